@@ -28,7 +28,7 @@
                stiffness="1500.0" damping="20.0"/>
         <inertial pos="0 0 0" mass="0.05" diaginertia="1e-4 1e-4 1e-4"/>
         <geom name="skin_collision" type="hfield" hfield="skin_surface" rgba="0.9 0.7 0.6 0.4" group="3"
-              contype="2" conaffinity="0" priority="1" solref="0.004 1" solimp="0.95 0.99 0.0005"
+              contype="2" conaffinity="0" priority="1" solref="0.008 1" solimp="0.95 0.99 0.0005"
               friction="0.3 0.005 0.0001" condim="3"/>
       </body>
       <body name="aruco" pos="0.1900 0.0820 0.0005">

@@ -7,8 +7,10 @@ seeds, fixed float formatting). Run through `scripts/generate_phantom.py`.
 from __future__ import annotations
 
 import hashlib
+import io
 import json
 import os
+import re
 import tempfile
 from pathlib import Path
 
@@ -160,10 +162,12 @@ def _write_nrrd(path: Path, vol: np.ndarray, origin: np.ndarray, spacing: float)
         "encoding": "gzip",
         "space units": ["mm", "mm", "mm"],
     }
-    with tempfile.TemporaryDirectory(dir=path.parent) as td:
-        tmp = Path(td) / path.name
-        nrrd.write(str(tmp), vol, header, compression_level=9)
-        os.replace(tmp, path)
+    buf = io.BytesIO()
+    nrrd.write(buf, vol, header, compression_level=9)
+    # pynrrd stamps the write time into a header comment; pin it so files are reproducible.
+    data = re.sub(rb"# on [^\n]*\(GMT\)\.\n", b"# written by russ_sim.phantom.generate (deterministic)\n",
+                  buf.getvalue(), count=1)
+    _atomic_write_bytes(path, data)
 
 
 def _marker_png(path: Path) -> None:
@@ -221,7 +225,7 @@ def phantom_mjcf(ph: ArmPhantom, xs: np.ndarray, ys: np.ndarray, H: np.ndarray) 
                stiffness="{TISSUE_STIFFNESS:.1f}" damping="{TISSUE_DAMPING:.1f}"/>
         <inertial pos="0 0 0" mass="{SURFACE_MASS}" diaginertia="1e-4 1e-4 1e-4"/>
         <geom name="skin_collision" type="hfield" hfield="skin_surface" rgba="0.9 0.7 0.6 0.4" group="3"
-              contype="2" conaffinity="0" priority="1" solref="0.004 1" solimp="0.95 0.99 0.0005"
+              contype="2" conaffinity="0" priority="1" solref="0.008 1" solimp="0.95 0.99 0.0005"
               friction="0.3 0.005 0.0001" condim="3"/>
       </body>
       <body name="aruco" pos="{mx:.4f} {my:.4f} 0.0005">

@@ -17,7 +17,7 @@ import numpy as np
 
 from russ_sim import paths
 
-HOME_QPOS = np.array([0.0, 0.785398, 0.0, -1.5708, 0.0, 0.0, 0.0])  # iiwa14.xml keyframe `home`
+from russ_sim.control.impedance import HOME_QPOS
 
 
 @dataclass(frozen=True)

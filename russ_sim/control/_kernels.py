@@ -1,0 +1,165 @@
+"""Compiled arithmetic of the impedance law and its first-order hold.
+
+The law acts on 6×7 and 7×7 matrices; in NumPy each of its ~60 small operations costs
+~1 µs of call overhead, which would make the 1 kHz control loop 3× slower than the
+physics. Numba compiles the same arithmetic (nothing here calls MuJoCo: the caller
+passes the Jacobian, M⁻¹Jᵀ and bias forces it got from MuJoCo).
+"""
+
+from __future__ import annotations
+
+import numpy as np
+from numba import njit
+
+# Layout of the `params` vector passed to `impedance_kernel`.
+P_K_TRANS, P_K_ROT, P_K_AXIAL, P_ZETA, P_K_CONTACT, P_K_NULL, P_D_NULL, P_K_LIM, P_LIM_MARGIN = range(9)
+N_PARAMS = 9
+
+
+@njit(cache=True)
+def rotation_error(quat_d: np.ndarray, R: np.ndarray, out: np.ndarray) -> None:
+    """out = rotation vector of R_d Rᵀ (base frame), R_d from the unit quaternion (wxyz)."""
+    w, x, y, z = quat_d[0], quat_d[1], quat_d[2], quat_d[3]
+    Rd = np.empty((3, 3))
+    Rd[0, 0] = 1 - 2 * (y * y + z * z)
+    Rd[0, 1] = 2 * (x * y - z * w)
+    Rd[0, 2] = 2 * (x * z + y * w)
+    Rd[1, 0] = 2 * (x * y + z * w)
+    Rd[1, 1] = 1 - 2 * (x * x + z * z)
+    Rd[1, 2] = 2 * (y * z - x * w)
+    Rd[2, 0] = 2 * (x * z - y * w)
+    Rd[2, 1] = 2 * (y * z + x * w)
+    Rd[2, 2] = 1 - 2 * (x * x + y * y)
+    E = Rd @ R.T
+    c = min(max(0.5 * (E[0, 0] + E[1, 1] + E[2, 2] - 1.0), -1.0), 1.0)
+    angle = np.arccos(c)
+    vx, vy, vz = E[2, 1] - E[1, 2], E[0, 2] - E[2, 0], E[1, 0] - E[0, 1]
+    s = np.sqrt(vx * vx + vy * vy + vz * vz)  # = 2 sin(angle)
+    if angle < 1e-6:
+        f = 0.5  # small-angle limit of angle / (2 sin angle)
+    elif np.pi - angle < 1e-4:
+        # Near 180°: the axis from the symmetric part (sign is arbitrary there).
+        ax = np.array([np.sqrt(max((E[0, 0] + 1) / 2, 0.0)), np.sqrt(max((E[1, 1] + 1) / 2, 0.0)),
+                       np.sqrt(max((E[2, 2] + 1) / 2, 0.0))])
+        if E[0, 1] < 0:
+            ax[1] = -ax[1]
+        if E[0, 2] < 0:
+            ax[2] = -ax[2]
+        out[0], out[1], out[2] = angle * ax[0], angle * ax[1], angle * ax[2]
+        return
+    else:
+        f = angle / s
+    out[0], out[1], out[2] = f * vx, f * vy, f * vz
+
+
+@njit(cache=True)
+def impedance_kernel(
+    J: np.ndarray,  # (6, 7) probe Jacobian [J_p; J_r], base frame
+    Minv_JT: np.ndarray,  # (7, 6) M⁻¹ Jᵀ
+    M_diag: np.ndarray,  # (7,) diagonal of the robot mass matrix
+    R: np.ndarray,  # (3, 3) probe orientation (columns = probe axes in base)
+    err: np.ndarray,  # (6,) pose error [x_d − x; rotvec(R_d Rᵀ)], base frame
+    v_d: np.ndarray,  # (6,) desired twist, base frame
+    f_axial: float,  # N along +z_p
+    in_contact: bool,
+    bias: np.ndarray,  # (7,) qfrc_bias
+    q: np.ndarray,
+    qd: np.ndarray,
+    q_null: np.ndarray,
+    q_low: np.ndarray,
+    q_high: np.ndarray,
+    params: np.ndarray,
+    tau: np.ndarray,  # out (7,)
+    K_q: np.ndarray,  # out (7, 7)
+    D_q: np.ndarray,  # out (7, 7)
+) -> bool:
+    """Eq. 3 with null-space posture and joint-limit springs; returns 'a joint is near a limit'."""
+    Lambda = np.linalg.inv(J @ Minv_JT + 1e-6 * np.eye(6))
+    k_lin = np.array([params[P_K_TRANS], params[P_K_TRANS], params[P_K_AXIAL]])
+    k_lin_damp = k_lin.copy()
+    if in_contact:
+        k_lin_damp[2] += params[P_K_CONTACT]
+    k_rot = params[P_K_ROT]
+    zeta2 = 2.0 * params[P_ZETA]
+    # Stiffness and damping set along the probe axes u_i (columns of R), in the base
+    # frame; damping from the effective inertia along u_i: diag(Rᵀ Λ R).
+    K_w = np.zeros((6, 6))
+    D_w = np.zeros((6, 6))
+    for i in range(3):
+        m_lin = 0.0
+        m_rot = 0.0
+        for a in range(3):
+            for b in range(3):
+                m_lin += R[a, i] * Lambda[a, b] * R[b, i]
+                m_rot += R[a, i] * Lambda[3 + a, 3 + b] * R[b, i]
+        d_lin = zeta2 * np.sqrt(k_lin_damp[i] * max(m_lin, 1e-6))
+        d_rot = zeta2 * np.sqrt(k_rot * max(m_rot, 1e-8))
+        for a in range(3):
+            for b in range(3):
+                uu = R[a, i] * R[b, i]
+                K_w[a, b] += k_lin[i] * uu
+                D_w[a, b] += d_lin * uu
+                D_w[3 + a, 3 + b] += d_rot * uu
+        K_w[3 + i, 3 + i] = k_rot
+    wrench = K_w @ err + D_w @ (v_d - J @ qd)
+    for a in range(3):
+        wrench[a] += f_axial * R[a, 2]
+    tau[:] = J.T @ wrench + bias
+
+    # Null space: N = I − Jᵀ (Λ J M⁻¹) (dynamically consistent).
+    N = np.eye(7) - J.T @ (Lambda @ Minv_JT.T)
+    k_null = params[P_K_NULL]
+    d_null = params[P_D_NULL]
+    tau += N @ (k_null * (q_null - q) - d_null * qd)
+    K_q[:, :] = J.T @ (K_w @ J) + k_null * N
+    D_q[:, :] = J.T @ (D_w @ J) + d_null * N
+
+    near = False
+    k_lim = params[P_K_LIM]
+    margin = params[P_LIM_MARGIN]
+    for j in range(7):
+        lo = q[j] - (q_low[j] + margin)
+        hi = (q_high[j] - margin) - q[j]
+        if lo < 0.0 or hi < 0.0:
+            near = True
+            d_lim = 2.0 * np.sqrt(k_lim * M_diag[j])
+            tau[j] += k_lim * (max(-lo, 0.0) - max(-hi, 0.0)) - d_lim * qd[j]
+            K_q[j, j] += k_lim
+            D_q[j, j] += d_lim
+    return near
+
+
+@njit(cache=True)
+def hold_torque(
+    c: np.ndarray, K_q: np.ndarray, D_q: np.ndarray, qpos: np.ndarray, qvel: np.ndarray,
+    ctrl: np.ndarray, q0: int, v0: int, a0: int,
+) -> None:
+    """ctrl[a0:a0+7] = c − K_q q − D_q q̇ (the law's first-order hold between updates)."""
+    for i in range(7):
+        s = c[i]
+        for j in range(7):
+            s -= K_q[i, j] * qpos[q0 + j] + D_q[i, j] * qvel[v0 + j]
+        ctrl[a0 + i] = s
+
+
+@njit(cache=True)
+def wrench_kernel(
+    M_full: np.ndarray, d0: int, qd: np.ndarray, qd_prev: np.ndarray, dt: float, bias: np.ndarray,
+    damping: np.ndarray, tau_meas: np.ndarray, tau_ext_prev: np.ndarray, alpha: float,
+    J: np.ndarray, R: np.ndarray, tau_ext: np.ndarray, wrench_probe: np.ndarray,
+) -> None:
+    """τ_ext = M q̈ + b + D_j q̇ − τ_meas (low-passed), then F = (J Jᵀ)⁻¹ J τ_ext in {p}."""
+    for i in range(7):
+        s = bias[i] + damping[i] * qd_prev[i] - tau_meas[i]
+        for j in range(7):
+            s += M_full[d0 + i, d0 + j] * (qd[j] - qd_prev[j]) / dt
+        tau_ext[i] = tau_ext_prev[i] + alpha * (s - tau_ext_prev[i])
+    F = np.linalg.solve(J @ J.T, J @ tau_ext)
+    for a in range(3):
+        f = 0.0
+        t = 0.0
+        for b in range(3):
+            f += R[b, a] * F[b]
+            t += R[b, a] * F[3 + b]
+        wrench_probe[a] = f
+        wrench_probe[3 + a] = t

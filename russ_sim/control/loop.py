@@ -1,0 +1,116 @@
+"""The simulation loop: the one place that writes `data.ctrl` and calls `mj_step`.
+
+The impedance law (Eq. 3) and the wrench estimate run at `control_hz` (≥ 100 Hz, a
+divisor of the physics rate). Between two law updates every physics step (1 kHz)
+applies the law's first-order hold τ = τ₀ − K_q (q − q₀) − D_q (q̇ − q̇₀), with the
+joint-space stiffness and damping the law returned: the Cartesian spring and damper
+stay live at 1 kHz (the fast wrist modes need it) while the model terms (J, M, Λ, b,
+null-space projector) are refreshed at the control rate. With control_hz equal to the
+physics rate the law itself runs every step.
+"""
+
+from __future__ import annotations
+
+from typing import NamedTuple
+
+import mujoco
+import numpy as np
+
+from russ_sim.control._kernels import hold_torque
+from russ_sim.control.impedance import (
+    ControlOutput,
+    ControllerState,
+    ImpedanceGains,
+    Target,
+    _impedance_torques,
+    probe_jacobian,
+    robot_index,
+    validate_target,
+)
+from russ_sim.control.wrench import WrenchEstimate, WrenchEstimatorState, estimate_wrench
+
+
+class LoopStep(NamedTuple):
+    control: ControlOutput
+    wrench: WrenchEstimate
+
+
+class ControlLoop:
+    """Physics + Cartesian impedance control of the probe.
+
+    model/data: the compiled scene. control_hz: law rate (Hz), must divide the physics
+    rate (1/timestep). q_posture: null-space posture (default: `home`).
+    """
+
+    def __init__(
+        self,
+        model: mujoco.MjModel,
+        data: mujoco.MjData,
+        gains: ImpedanceGains = ImpedanceGains(),
+        control_hz: float = 100.0,
+        q_posture: np.ndarray | None = None,
+    ) -> None:
+        physics_hz = 1.0 / model.opt.timestep
+        decimation = physics_hz / control_hz
+        if control_hz < 100 or decimation < 1 or abs(decimation - round(decimation)) > 1e-6:
+            raise ValueError(
+                f"control_hz must be >= 100 Hz and divide the physics rate {physics_hz:g} Hz "
+                f"(e.g. {physics_hz:g}, {physics_hz / 2:g}, {physics_hz / 5:g}, {physics_hz / 10:g}); got {control_hz!r}"
+            )
+        self.model = model
+        self.data = data
+        self.gains = gains
+        self.decimation = int(round(decimation))
+        self.control_dt = self.decimation * model.opt.timestep
+        self.index = robot_index(model)
+        if not (np.all(np.diff(self.index.dof) == 1) and np.all(np.diff(self.index.qpos) == 1)):
+            raise ValueError("the robot's joints must be contiguous in qpos/qvel (attach the robot first)")
+        self._q = slice(int(self.index.qpos[0]), int(self.index.qpos[0]) + 7)
+        self._v = slice(int(self.index.dof[0]), int(self.index.dof[0]) + 7)
+        self._a = self.index.actuators
+        if not np.all(np.diff(self._a) == 1):
+            raise ValueError("the robot's actuators must be contiguous (joint1…joint7 in order)")
+        self._J: np.ndarray | None = None
+        self.q_posture = q_posture
+        self.reset()
+
+    def reset(self) -> None:
+        """Forget controller and estimator state (call after changing qpos by hand)."""
+        self.ctrl_state = ControllerState()
+        self.est_state = WrenchEstimatorState()
+        self.last: LoopStep | None = None
+
+    def step(self, target: Target, n_control: int = 1) -> LoopStep:
+        """Advance `n_control` control periods towards `target`; return the last update."""
+        target = validate_target(target)
+        m, d, idx = self.model, self.data, self.index
+        for _ in range(n_control):
+            if self.last is None:
+                mujoco.mj_forward(m, d)
+                J = probe_jacobian(m, d, idx)
+                est = estimate_wrench(m, d, idx, self.est_state, self.control_dt, jacobian=J)
+            else:
+                est, J = self.last.wrench, self._J
+            out = _impedance_torques(
+                m, d, target, self.gains, idx, self.ctrl_state,
+                est.contact_force, self.control_dt, self.q_posture, J,
+            )
+            self.ctrl_state = out.state
+            d.ctrl[self._a] = out.torque
+            mujoco.mj_step(m, d)
+            if self.decimation > 1:
+                tau0, q0, qd0 = out.tau_unclipped, out.q, out.qvel
+                Kq, Dq = out.stiffness_joint, out.damping_joint
+                # τ = c − K_q q − D_q q̇; MuJoCo clamps ctrl to the torque limits (ctrlrange).
+                c = tau0 + Kq @ q0 + Dq @ qd0
+                qpos, qvel, ctrl = d.qpos, d.qvel, d.ctrl
+                q_adr, v_adr, a_adr = self._q.start, self._v.start, int(self._a[0])
+                for _ in range(self.decimation - 1):
+                    hold_torque(c, Kq, Dq, qpos, qvel, ctrl, q_adr, v_adr, a_adr)
+                    mujoco.mj_step(m, d)
+            # After mj_step, data's kinematics are those the next law update reads: share J.
+            self._J = probe_jacobian(m, d, idx)
+            est = estimate_wrench(m, d, idx, est.state, self.control_dt, jacobian=self._J)
+            self.est_state = est.state
+            self.last = LoopStep(out, est)
+        return self.last
