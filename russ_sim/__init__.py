@@ -1,3 +1,11 @@
 """russ_sim: a MuJoCo digital twin of motion-aware robotic ultrasound (Jiang et al., TIM 2022)."""
 
+import os as _os
+
+# Headless by default: MuJoCo picks its GL backend when `mujoco` is first imported, so
+# choose EGL (works on Mesa without a display) before that unless the user chose one.
+if "MUJOCO_GL" not in _os.environ and not _os.environ.get("DISPLAY"):
+    _os.environ["MUJOCO_GL"] = "egl"
+    _os.environ.setdefault("PYOPENGL_PLATFORM", "egl")
+
 __version__ = "0.1.0"

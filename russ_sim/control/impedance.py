@@ -56,9 +56,11 @@ class ImpedanceGains:
     max_position_error: float = 0.05  # m, saturation of x_d − x per control step
     max_rotation_error: float = 0.5  # rad
     reach_min: float = 0.25  # m from the shoulder: closer targets are pushed out
-    reach_max: float = 1.0  # m from the shoulder: farther targets are pulled in
+    reach_max: float = 0.9  # m from the shoulder (full stretch 1.09 m): stay clear of the elbow singularity
     joint_limit_margin: float = 0.09  # rad (≈5°): repulsion starts this far from a limit
-    joint_limit_stiffness: float = 300.0  # N·m/rad
+    joint_limit_stiffness: float = 2000.0  # N·m/rad: outweighs the task torque before the stop
+    velocity_limit_fraction: float = 0.9  # brake joints above this fraction of the rated speed
+    velocity_brake_time: float = 0.05  # s, time constant of that brake
 
     @functools.cached_property
     def kernel_params(self) -> np.ndarray:
@@ -97,6 +99,7 @@ class ControlOutput(NamedTuple):
     clipped_torque: bool  # some joint torque hit its limit
     clipped_target: bool  # target pulled into the reachable shell / error saturated
     joint_limit_active: bool  # a joint is within the limit margin
+    velocity_limit_active: bool  # a joint is braked for exceeding its rated speed fraction
     position_error: np.ndarray  # (3,) m, x_d − x (after clipping), base frame
     rotation_error: np.ndarray  # (3,) rad, rotation vector of R_d Rᵀ, base frame
     q: np.ndarray  # (7,) joint positions the law was evaluated at
@@ -118,6 +121,7 @@ class RobotIndex(NamedTuple):
     q_low: np.ndarray
     q_high: np.ndarray
     torque_sensor_adr: np.ndarray  # sensordata addresses of torque_joint1…7
+    velocity_limit: np.ndarray  # rad/s, rated joint speeds (custom numeric iiwa14_velocity_limit)
 
 
 def robot_index(model: mujoco.MjModel, site: str = "probe") -> RobotIndex:
@@ -142,6 +146,7 @@ def robot_index(model: mujoco.MjModel, site: str = "probe") -> RobotIndex:
         q_low=model.jnt_range[jids, 0].copy(),
         q_high=model.jnt_range[jids, 1].copy(),
         torque_sensor_adr=np.array([model.sensor_adr[model.sensor(f"torque_{n}").id] for n in ROBOT_JOINTS]),
+        velocity_limit=np.array(model.numeric("iiwa14_velocity_limit").data, dtype=float),
     )
 
 
@@ -272,6 +277,15 @@ def _impedance_torques(
         HOME_QPOS if q_posture is None else q_posture, index.q_low, index.q_high,
         gains.kernel_params, tau, K_q, D_q,
     )
+    # Rated joint speeds: brake the excess above a fraction of the limit, reported.
+    v_max = gains.velocity_limit_fraction * index.velocity_limit
+    excess = qd - np.minimum(np.maximum(qd, -v_max), v_max)
+    too_fast = bool(excess.any())
+    if too_fast:
+        brake = M_full.diagonal()[d0:d0 + 7] / gains.velocity_brake_time * (excess != 0)
+        tau -= brake * excess
+        D_q += np.diag(brake)
+
     tau_c = np.minimum(np.maximum(tau, index.torque_low), index.torque_high)
     return ControlOutput(
         torque=tau_c,
@@ -279,6 +293,7 @@ def _impedance_torques(
         clipped_torque=bool((tau_c != tau).any()),
         clipped_target=clipped_target,
         joint_limit_active=bool(near),
+        velocity_limit_active=too_fast,
         position_error=err[:3],
         rotation_error=err[3:],
         q=q,

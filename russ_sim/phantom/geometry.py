@@ -50,7 +50,7 @@ class PhantomParams:
     artery_length: float = 0.44
     artery_radius: tuple[float, float] = (0.004, 0.0025)  # proximal → distal
     artery_wall: float = 0.0006
-    artery_depth: tuple[float, float] = (0.016, 0.011)  # centre depth under the smooth skin top
+    artery_depth: tuple[float, float] = (0.0145, 0.0115)  # centre depth under the smooth skin top
     artery_lateral_amplitude: float = 0.007
     elbow_x: float = 0.0  # humerus ends / radius and ulna start
     board_size: tuple[float, float, float] = (0.58, 0.24, 0.012)  # full x, y, thickness
@@ -184,7 +184,11 @@ class ArmPhantom:
         z_top = zc + b * np.sqrt(np.clip(1.0 - (y / a) ** 2, 0.0, 1.0))
         d0, d1 = p.artery_depth
         depth = d0 + (d1 - d0) * s + 0.0015 * np.sin(3.0 * np.pi * s)
-        return np.stack([x, y, z_top - depth], axis=-1)
+        # Follow half of the skin bump above (soft tissue drapes over the vessel), which
+        # keeps the depth under the real, bumpy skin inside 8–20 mm.
+        phi_top = np.arctan2(np.sqrt(np.clip(1.0 - (y / a) ** 2, 0.0, 1.0)) * b, y)
+        z = z_top - depth + 0.5 * self.bump_height(x, phi_top)
+        return np.stack([x, y, z], axis=-1)
 
     # --- labels --------------------------------------------------------------------
     def label_slice(self, x: float, y: np.ndarray, z: np.ndarray) -> np.ndarray:

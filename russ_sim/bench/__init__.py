@@ -1,0 +1,1 @@
+"""Experiments and timings: contact scenarios now; paper sweeps and reports later."""

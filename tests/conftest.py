@@ -1,0 +1,29 @@
+import mujoco
+import numpy as np
+import pytest
+
+from russ_sim.scene import SceneConfig, build_model, reset_to_home
+
+
+@pytest.fixture(scope="session")
+def scene_model() -> mujoco.MjModel:
+    return build_model()
+
+
+@pytest.fixture()
+def scene(scene_model):
+    data = mujoco.MjData(scene_model)
+    reset_to_home(scene_model, data)
+    return scene_model, data
+
+
+@pytest.fixture()
+def rng():
+    return np.random.default_rng(12345)
+
+
+ALL_SCENES = {
+    "robot": SceneConfig(with_probe=False, with_phantom=False),
+    "robot+probe": SceneConfig(with_phantom=False),
+    "full": SceneConfig(),
+}
