@@ -6,6 +6,7 @@
 -->
 <mujoco model="russ_scene">
   <compiler angle="radian" autolimits="true"/>
+  <!-- Elliptic friction cones: pyramidal ones let the capsule face chatter off the heightfield. -->
   <option timestep="0.001" integrator="implicitfast" cone="elliptic" impratio="1"/>
   <size memory="16M"/>
   <visual>

@@ -106,7 +106,7 @@ def test_collision_heightfield_is_the_true_skin(scene):
         dist = mujoco.mj_ray(m, d, start, -R[:, 2], group, 1, -1, geom)
         assert geom[0] == m.geom("skin_collision").id
         errs.append((0.2 - dist) - PH.top_height(x, y)[0, 0])
-    assert np.max(np.abs(errs)) < 2e-4
+    assert np.max(np.abs(errs)) < 4e-4  # linear interpolation on the 4 mm grid; budget is 1 mm
     # ...and the true skin has valleys a hull would bridge by more than the 1 mm budget.
     skin = trimesh.load(paths.PHANTOM_DIR / "arm_skin.stl")
     hull = skin.convex_hull

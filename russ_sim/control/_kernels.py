@@ -12,8 +12,12 @@ import numpy as np
 from numba import njit
 
 # Layout of the `params` vector passed to `impedance_kernel`.
-P_K_TRANS, P_K_ROT, P_K_AXIAL, P_ZETA, P_K_CONTACT, P_K_NULL, P_D_NULL, P_K_LIM, P_LIM_MARGIN = range(9)
-N_PARAMS = 9
+(P_K_TRANS, P_K_ROT, P_K_AXIAL, P_ZETA, P_K_CONTACT, P_K_NULL, P_D_NULL, P_K_LIM, P_LIM_MARGIN,
+ P_MAX_POS_ERR, P_MAX_ROT_ERR, P_REACH_MIN, P_REACH_MAX, P_VEL_FRACTION, P_BRAKE_TIME) = range(15)
+N_PARAMS = 15
+SHOULDER = np.array([0.0, 0.0, 0.36])  # joint-2 axis in the base frame: reach is measured from it
+# Indices of the `flags` output of `impedance_kernel`.
+F_CLIPPED_TARGET, F_NEAR_LIMIT, F_TOO_FAST = range(3)
 
 
 @njit(cache=True)
@@ -54,11 +58,13 @@ def rotation_error(quat_d: np.ndarray, R: np.ndarray, out: np.ndarray) -> None:
 
 @njit(cache=True)
 def impedance_kernel(
+    pos_d: np.ndarray,  # (3,) desired probe position, base frame
+    quat_d: np.ndarray,  # (4,) desired orientation, unit wxyz
+    x: np.ndarray,  # (3,) probe position
+    R: np.ndarray,  # (3, 3) probe orientation (columns = probe axes in base)
     J: np.ndarray,  # (6, 7) probe Jacobian [J_p; J_r], base frame
     Minv_JT: np.ndarray,  # (7, 6) M⁻¹ Jᵀ
     M_diag: np.ndarray,  # (7,) diagonal of the robot mass matrix
-    R: np.ndarray,  # (3, 3) probe orientation (columns = probe axes in base)
-    err: np.ndarray,  # (6,) pose error [x_d − x; rotvec(R_d Rᵀ)], base frame
     v_d: np.ndarray,  # (6,) desired twist, base frame
     f_axial: float,  # N along +z_p
     in_contact: bool,
@@ -68,12 +74,41 @@ def impedance_kernel(
     q_null: np.ndarray,
     q_low: np.ndarray,
     q_high: np.ndarray,
+    v_limit: np.ndarray,
     params: np.ndarray,
     tau: np.ndarray,  # out (7,)
     K_q: np.ndarray,  # out (7, 7)
     D_q: np.ndarray,  # out (7, 7)
-) -> bool:
-    """Eq. 3 with null-space posture and joint-limit springs; returns 'a joint is near a limit'."""
+    err: np.ndarray,  # out (6,) pose error after clipping [x_d − x; rotvec(R_d Rᵀ)]
+    flags: np.ndarray,  # out (3,) bool: clipped target, near a joint limit, braking a fast joint
+) -> None:
+    """Eq. 3 with workspace clipping, null-space posture, joint-limit and speed guards."""
+    flags[:] = False
+    # Workspace: keep the target inside the reachable shell around the shoulder.
+    rel = pos_d - SHOULDER
+    dist = np.sqrt(rel @ rel)
+    target = pos_d.copy()
+    if dist > params[P_REACH_MAX] or dist < params[P_REACH_MIN]:
+        flags[F_CLIPPED_TARGET] = True
+        r = min(max(dist, params[P_REACH_MIN]), params[P_REACH_MAX])
+        if dist > 1e-9:
+            target = SHOULDER + rel * (r / dist)
+        else:
+            target = SHOULDER + np.array([r, 0.0, 0.0])
+    for a in range(3):
+        err[a] = target[a] - x[a]
+    rot = np.empty(3)
+    rotation_error(quat_d, R, rot)
+    err[3:] = rot
+    n_p = np.sqrt(err[0] ** 2 + err[1] ** 2 + err[2] ** 2)
+    if n_p > params[P_MAX_POS_ERR]:
+        err[:3] *= params[P_MAX_POS_ERR] / n_p
+        flags[F_CLIPPED_TARGET] = True
+    n_r = np.sqrt(err[3] ** 2 + err[4] ** 2 + err[5] ** 2)
+    if n_r > params[P_MAX_ROT_ERR]:
+        err[3:] *= params[P_MAX_ROT_ERR] / n_r
+        flags[F_CLIPPED_TARGET] = True
+
     Lambda = np.linalg.inv(J @ Minv_JT + 1e-6 * np.eye(6))
     k_lin = np.array([params[P_K_TRANS], params[P_K_TRANS], params[P_K_AXIAL]])
     k_lin_damp = k_lin.copy()
@@ -114,19 +149,26 @@ def impedance_kernel(
     K_q[:, :] = J.T @ (K_w @ J) + k_null * N
     D_q[:, :] = J.T @ (D_w @ J) + d_null * N
 
-    near = False
     k_lim = params[P_K_LIM]
     margin = params[P_LIM_MARGIN]
     for j in range(7):
+        # Joint limits: a spring pushing back inside the margin.
         lo = q[j] - (q_low[j] + margin)
         hi = (q_high[j] - margin) - q[j]
         if lo < 0.0 or hi < 0.0:
-            near = True
+            flags[F_NEAR_LIMIT] = True
             d_lim = 2.0 * np.sqrt(k_lim * M_diag[j])
             tau[j] += k_lim * (max(-lo, 0.0) - max(-hi, 0.0)) - d_lim * qd[j]
             K_q[j, j] += k_lim
             D_q[j, j] += d_lim
-    return near
+        # Rated speed: brake the excess above a fraction of it.
+        v_max = params[P_VEL_FRACTION] * v_limit[j]
+        excess = qd[j] - min(max(qd[j], -v_max), v_max)
+        if excess != 0.0:
+            flags[F_TOO_FAST] = True
+            brake = M_diag[j] / params[P_BRAKE_TIME]
+            tau[j] -= brake * excess
+            D_q[j, j] += brake
 
 
 @njit(cache=True)

@@ -29,11 +29,9 @@ import mujoco
 import numpy as np
 
 from russ_sim.control import _kernels as _k
-from russ_sim.control._kernels import impedance_kernel, rotation_error
+from russ_sim.control._kernels import SHOULDER, impedance_kernel  # noqa: F401 (SHOULDER re-exported)
 
 ROBOT_JOINTS = tuple(f"joint{i}" for i in range(1, 8))
-# Shoulder (joint 2 axis) in the base frame; the reach bound is measured from it.
-SHOULDER = np.array([0.0, 0.0, 0.36])
 _ZERO6 = np.zeros(6)
 HOME_QPOS = np.array([0.0, 0.785398, 0.0, -1.5708, 0.0, 0.0, 0.0])  # iiwa14.xml keyframe `home`
 
@@ -70,6 +68,9 @@ class ImpedanceGains:
         p[_k.P_ZETA], p[_k.P_K_CONTACT] = self.damping_ratio, self.k_contact_nominal
         p[_k.P_K_NULL], p[_k.P_D_NULL] = self.k_null, self.d_null
         p[_k.P_K_LIM], p[_k.P_LIM_MARGIN] = self.joint_limit_stiffness, self.joint_limit_margin
+        p[_k.P_MAX_POS_ERR], p[_k.P_MAX_ROT_ERR] = self.max_position_error, self.max_rotation_error
+        p[_k.P_REACH_MIN], p[_k.P_REACH_MAX] = self.reach_min, self.reach_max
+        p[_k.P_VEL_FRACTION], p[_k.P_BRAKE_TIME] = self.velocity_limit_fraction, self.velocity_brake_time
         return p
 
     def __post_init__(self) -> None:
@@ -217,38 +218,11 @@ def _impedance_torques(
 ) -> ControlOutput:
     """`impedance_torques` for an already validated target (the loop validates once per call)."""
     dt = model.opt.timestep if dt is None else dt
-    dof = index.dof
+    d0 = int(index.dof[0])
     q0 = int(index.qpos[0])
-    q = data.qpos[q0:q0 + 7].copy()
-    qd = data.qvel[int(dof[0]):int(dof[0]) + 7].copy()
-
-    # Workspace: keep the target inside the reachable shell around the shoulder.
-    clipped_target = False
-    pos_d = target.position
-    rel = pos_d - SHOULDER
-    dist = math.sqrt(rel @ rel)
-    if dist > gains.reach_max or dist < gains.reach_min:
-        clipped_target = True
-        safe = rel / dist if dist > 1e-9 else np.array([1.0, 0.0, 0.0])
-        pos_d = SHOULDER + safe * min(max(dist, gains.reach_min), gains.reach_max)
-
-    xmat = data.site_xmat[index.site]
-    err = np.empty(6)
-    err[:3] = pos_d - data.site_xpos[index.site]
-    rotation_error(target.quat, xmat.reshape(3, 3), err[3:])
-    n_p = math.sqrt(err[:3] @ err[:3])
-    if n_p > gains.max_position_error:
-        err[:3] *= gains.max_position_error / n_p
-        clipped_target = True
-    n_r = math.sqrt(err[3:] @ err[3:])
-    if n_r > gains.max_rotation_error:
-        err[3:] *= gains.max_rotation_error / n_r
-        clipped_target = True
-
     J = probe_jacobian(model, data, index) if jacobian is None else jacobian
     # M⁻¹ Jᵀ from MuJoCo's own factorisation of the mass matrix (robot block: the
     # phantom's DoF is not coupled to the robot's).
-    d0 = int(dof[0])
     jac_full = np.zeros((6, model.nv))
     jac_full[:, d0:d0 + 7] = J
     Minv_JT_full = np.empty_like(jac_full)
@@ -267,33 +241,29 @@ def _impedance_torques(
         integral = min(max(integral, -gains.force_integral_max), gains.force_integral_max)
     f_axial = target.force + (integral if target.force > 0 else 0.0)
 
+    q = data.qpos[q0:q0 + 7].copy()
+    qd = data.qvel[d0:d0 + 7].copy()
     tau = np.empty(7)
     K_q = np.empty((7, 7))
     D_q = np.empty((7, 7))
-    near = impedance_kernel(
+    err = np.empty(6)
+    flags = np.zeros(3, dtype=np.bool_)
+    impedance_kernel(
+        target.position, target.quat, data.site_xpos[index.site], data.site_xmat[index.site].reshape(3, 3),
         J, np.ascontiguousarray(Minv_JT_full[:, d0:d0 + 7].T), M_full.diagonal()[d0:d0 + 7].copy(),
-        xmat.reshape(3, 3), err, _ZERO6 if target.velocity is None else target.velocity,
-        f_axial, in_contact, data.qfrc_bias[d0:d0 + 7], q, qd,
-        HOME_QPOS if q_posture is None else q_posture, index.q_low, index.q_high,
-        gains.kernel_params, tau, K_q, D_q,
+        _ZERO6 if target.velocity is None else target.velocity, f_axial, in_contact,
+        data.qfrc_bias[d0:d0 + 7], q, qd, HOME_QPOS if q_posture is None else q_posture,
+        index.q_low, index.q_high, index.velocity_limit, gains.kernel_params,
+        tau, K_q, D_q, err, flags,
     )
-    # Rated joint speeds: brake the excess above a fraction of the limit, reported.
-    v_max = gains.velocity_limit_fraction * index.velocity_limit
-    excess = qd - np.minimum(np.maximum(qd, -v_max), v_max)
-    too_fast = bool(excess.any())
-    if too_fast:
-        brake = M_full.diagonal()[d0:d0 + 7] / gains.velocity_brake_time * (excess != 0)
-        tau -= brake * excess
-        D_q += np.diag(brake)
-
     tau_c = np.minimum(np.maximum(tau, index.torque_low), index.torque_high)
     return ControlOutput(
         torque=tau_c,
         state=ControllerState(integral),
         clipped_torque=bool((tau_c != tau).any()),
-        clipped_target=clipped_target,
-        joint_limit_active=bool(near),
-        velocity_limit_active=too_fast,
+        clipped_target=bool(flags[_k.F_CLIPPED_TARGET]),
+        joint_limit_active=bool(flags[_k.F_NEAR_LIMIT]),
+        velocity_limit_active=bool(flags[_k.F_TOO_FAST]),
         position_error=err[:3],
         rotation_error=err[3:],
         q=q,
@@ -302,9 +272,3 @@ def _impedance_torques(
         stiffness_joint=K_q,
         damping_joint=D_q,
     )
-
-
-def _robot_mass(model: mujoco.MjModel, data: mujoco.MjData, dof: np.ndarray) -> np.ndarray:
-    M_full = np.zeros((model.nv, model.nv))
-    mujoco.mj_fullM(model, data, M_full)
-    return M_full[np.ix_(dof, dof)]

@@ -72,6 +72,10 @@ class ControlLoop:
             raise ValueError("the robot's actuators must be contiguous (joint1…joint7 in order)")
         self._J: np.ndarray | None = None
         self.q_posture = q_posture
+        # Optional (n, 7) array: when set, every physics step's torques are written to it
+        # row by row (benchmarks replay them open loop to time raw mj_step on the same path).
+        self.ctrl_log: np.ndarray | None = None
+        self._log_row = 0
         self.reset()
 
     def reset(self) -> None:
@@ -79,6 +83,11 @@ class ControlLoop:
         self.ctrl_state = ControllerState()
         self.est_state = WrenchEstimatorState()
         self.last: LoopStep | None = None
+
+    def _log(self, d: mujoco.MjData) -> None:
+        if self.ctrl_log is not None and self._log_row < len(self.ctrl_log):
+            self.ctrl_log[self._log_row] = d.ctrl[self._a]
+            self._log_row += 1
 
     def step(self, target: Target, n_control: int = 1) -> LoopStep:
         """Advance `n_control` control periods towards `target`; return the last update."""
@@ -97,6 +106,7 @@ class ControlLoop:
             )
             self.ctrl_state = out.state
             d.ctrl[self._a] = out.torque
+            self._log(d)
             mujoco.mj_step(m, d)
             if self.decimation > 1:
                 tau0, q0, qd0 = out.tau_unclipped, out.q, out.qvel
@@ -107,6 +117,8 @@ class ControlLoop:
                 q_adr, v_adr, a_adr = self._q.start, self._v.start, int(self._a[0])
                 for _ in range(self.decimation - 1):
                     hold_torque(c, Kq, Dq, qpos, qvel, ctrl, q_adr, v_adr, a_adr)
+                    if self.ctrl_log is not None:
+                        self._log(d)
                     mujoco.mj_step(m, d)
             # After mj_step, data's kinematics are those the next law update reads: share J.
             self._J = probe_jacobian(m, d, idx)

@@ -19,7 +19,7 @@ import numpy as np
 from russ_sim.phantom.geometry import LABELS, ArmPhantom, PhantomParams
 
 CT_SPACING = 0.0005  # m, isotropic voxel of the label volume
-HFIELD_SPACING = 0.002  # m, grid of the collision heightfield
+HFIELD_SPACING = 0.004  # m, grid of the collision heightfield
 SKIN_RING_STEP = 0.0025  # m between mesh rings along the arm
 SKIN_RING_POINTS = 96
 SKIN_MESH_LIFT = 0.0004  # m: the mesh's flat bottom floats above the board (no z-fighting)
