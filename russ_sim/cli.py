@@ -56,7 +56,8 @@ def cmd_run(args: argparse.Namespace) -> int:
     print()
     for name, value, note in rows:
         print(f"  {name:<{width}}  {value:>22}   {note}")
-    print(f"\n  simulated {s.t[-1] + 6.5:.1f} s of physics in {wall:.1f} s wall time")
+    sim = p.sim_time + s.sim_time
+    print(f"\n  simulated {sim:.1f} s of physics in {wall:.1f} s wall time ({sim / wall:.1f}x real time, incl. metrics)")
     if args.out:
         out = Path(args.out)
         _write_json_atomic(out / "press_slide.json", {

@@ -1,6 +1,6 @@
 """Physics + control throughput beside raw `mj_step`, and the skin-contact accuracy.
 
-    python scripts/bench_control.py [--seconds 5] [--repeats 3] [--out FILE.json]
+    python scripts/bench_control.py [--seconds 2] [--repeats 7] [--out FILE.json]
 
 Measured in one run on this machine:
   * raw `mj_step` on the composed scene, free space and in sliding contact;
@@ -98,11 +98,18 @@ def bench_throughput(seconds: float, repeats: int) -> dict:
         return time.perf_counter() - t0
 
     for name, state, contact in (("free_space", free_state, False), ("sliding_contact", contact_state, True)):
-        log = np.zeros((n_steps, 7))
-        run_controlled(state, 100.0, contact, log)
-        raw = [run_raw(state, log) for _ in range(repeats)]
-        c100 = [run_controlled(state, 100.0, contact) for _ in range(repeats)]
-        c1k = [run_controlled(state, 1000.0, contact) for _ in range(repeats)]
+        log100 = np.zeros((n_steps, 7))
+        log1k = np.zeros((n_steps, 7))
+        run_controlled(state, 100.0, contact, log100)
+        run_controlled(state, 1000.0, contact, log1k)
+        # Interleave raw and controlled runs so both see the same machine load; the
+        # ratios are medians of paired runs.
+        raw, c100, raw1k, c1k = [], [], [], []
+        for _ in range(repeats):
+            raw.append(run_raw(state, log100))
+            c100.append(run_controlled(state, 100.0, contact))
+            raw1k.append(run_raw(state, log1k))
+            c1k.append(run_controlled(state, 1000.0, contact))
         raw_us = _median_us(raw, n_steps)
         out[name] = {
             "raw_mj_step_us": raw_us,
@@ -111,9 +118,8 @@ def bench_throughput(seconds: float, repeats: int) -> dict:
             "raw_rtf": 1e6 * model.opt.timestep / raw_us,
             "control100_rtf": 1e6 * model.opt.timestep / _median_us(c100, n_steps),
             "control1000_rtf": 1e6 * model.opt.timestep / _median_us(c1k, n_steps),
-            "control100_over_raw": _median_us(c100, n_steps) / raw_us,
-            "control1000_over_raw": _median_us(c1k, n_steps) / raw_us,
-            "contacts": int(data.ncon),
+            "control100_over_raw": float(np.median(np.array(c100) / np.array(raw))),
+            "control1000_over_raw": float(np.median(np.array(c1k) / np.array(raw1k))),
         }
 
     # Per-call costs of the law and the estimator.
@@ -162,8 +168,8 @@ def bench_skin_contact() -> dict:
 
 def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("--seconds", type=float, default=5.0, help="simulated seconds per timing run (default 5)")
-    ap.add_argument("--repeats", type=int, default=3, help="timing runs per figure, median taken (default 3)")
+    ap.add_argument("--seconds", type=float, default=2.0, help="simulated seconds per timing run (default 2)")
+    ap.add_argument("--repeats", type=int, default=7, help="paired timing runs per figure, median taken (default 7)")
     ap.add_argument("--out", type=Path, default=None, help="also write the figures as JSON")
     args = ap.parse_args()
     if args.seconds <= 0 or args.repeats < 1:
@@ -174,7 +180,7 @@ def main() -> int:
     res["settings"] = {"seconds": args.seconds, "repeats": args.repeats, "timestep_s": 0.001}
 
     th = res["throughput"]
-    print("Physics + control throughput (median of %d runs, %.0f s simulated each)" % (args.repeats, args.seconds))
+    print("Physics + control throughput (median of %d paired runs, %.0f s simulated each)" % (args.repeats, args.seconds))
     print(f"  {'scenario':<16} {'raw mj_step':>16} {'+ law 100 Hz':>22} {'+ law 1 kHz':>22}")
     for name in ("free_space", "sliding_contact"):
         t = th[name]

@@ -84,6 +84,7 @@ class PressResult(NamedTuple):
     indentation: float  # m, tissue surface displacement
     probe_depth: float  # m, face below the undeformed skin
     tissue_stiffness: float  # N/m seen: force / indentation
+    sim_time: float  # s of physics simulated
 
 
 class SlideResult(NamedTuple):
@@ -97,6 +98,7 @@ class SlideResult(NamedTuple):
     gap_min: float  # m, face line vs true indented skin, while in contact
     gap_max: float
     contact_fraction: float
+    sim_time: float  # s of physics simulated (approach included)
     t: np.ndarray
     force: np.ndarray
     lateral: np.ndarray
@@ -158,6 +160,7 @@ def press(
         indentation=indent,
         probe_depth=depth,
         tissue_stiffness=float(true_mean / indent) if indent > 1e-6 else float("nan"),
+        sim_time=float(data.time),
     )
 
 
@@ -205,5 +208,6 @@ def slide(
         gap_min=float(gap[contact].min()) if contact.any() else float("nan"),
         gap_max=float(gap[contact].max()) if contact.any() else float("nan"),
         contact_fraction=float(contact.mean()),
+        sim_time=float(data.time),
         t=t, force=F, lateral=lat, gap=gap,
     )

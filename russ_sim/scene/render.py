@@ -18,6 +18,14 @@ def make_renderer(model: mujoco.MjModel, height: int, width: int) -> mujoco.Rend
         return mujoco.Renderer(model, height=height, width=width)
     except Exception as exc:  # GL context creation fails in backend-specific ways
         backend = os.environ.get("MUJOCO_GL", "(default)")
+        from mujoco.rendering.classic import gl_context
+
+        chosen = getattr(gl_context, "_MUJOCO_GL", None)  # what mujoco read when it was imported
+        if chosen is not None and chosen != os.environ.get("MUJOCO_GL", "").lower():
+            raise RuntimeError(
+                f"mujoco was imported before russ_sim picked MUJOCO_GL={backend} and uses "
+                f"'{chosen or 'glfw'}' ({exc}). Import russ_sim before mujoco, or set MUJOCO_GL=egl in the environment."
+            ) from exc
         raise RuntimeError(
             f"No OpenGL backend could be loaded for offscreen rendering (MUJOCO_GL={backend}: {exc}). "
             "Set MUJOCO_GL=egl (Mesa/NVIDIA EGL, no display needed), MUJOCO_GL=osmesa (software), "

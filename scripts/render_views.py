@@ -1,0 +1,65 @@
+"""Render what the twin shows (README pictures): Kinect RGB and depth, and close-ups.
+
+    python scripts/render_views.py [--out assets/renders]
+
+The robot first presses the probe on the arm with 5 N through the impedance controller.
+"""
+
+import argparse
+from pathlib import Path
+
+from russ_sim import paths  # first: picks the headless GL backend before mujoco loads
+
+import cv2
+import mujoco
+import numpy as np
+
+from russ_sim.bench.contact import _approach, _skin_point, phantom_pose, probe_down_quat
+from russ_sim.control import ControlLoop
+from russ_sim.phantom import ArmPhantom
+from russ_sim.scene import build_model, reset_to_home
+from russ_sim.scene.render import make_renderer
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--out", type=Path, default=paths.ASSETS / "renders")
+    args = ap.parse_args()
+    args.out.mkdir(parents=True, exist_ok=True)
+    m = build_model()
+    d = mujoco.MjData(m)
+    reset_to_home(m, d)
+    loop = ControlLoop(m, d)
+    R, p = phantom_pose(m, d)
+    _approach(loop, _skin_point(ArmPhantom(), R, p, 0.05, 0.0), probe_down_quat(R), 5.0)
+
+    r = make_renderer(m, 384, 512)
+    r.update_scene(d, camera="kinect")
+    cv2.imwrite(str(args.out / "kinect_rgb.png"), r.render()[:, :, ::-1])
+    r.enable_depth_rendering()
+    r.update_scene(d, camera="kinect")
+    depth = r.render()
+    r.disable_depth_rendering()
+    near, far = 0.5, 1.6
+    vis = (255 * np.clip((far - depth) / (far - near), 0, 1)).astype(np.uint8)
+    cv2.imwrite(str(args.out / "kinect_depth.png"), cv2.applyColorMap(vis, cv2.COLORMAP_TURBO))
+
+    r2 = make_renderer(m, 480, 640)
+    cam = mujoco.MjvCamera()
+    cam.lookat[:] = [0.55, 0.02, 0.12]
+    cam.distance, cam.azimuth, cam.elevation = 1.5, 135, -25
+    r2.update_scene(d, camera=cam)
+    cv2.imwrite(str(args.out / "overview.png"), r2.render()[:, :, ::-1])
+    opt = mujoco.MjvOption()
+    opt.geomgroup[4] = 1  # show the artery inside the arm
+    m.geom_rgba[m.geom("skin").id, 3] = 0.45
+    cam.lookat[:] = d.site_xpos[m.site("probe").id]
+    cam.distance, cam.azimuth, cam.elevation = 0.28, 120, -20
+    r2.update_scene(d, camera=cam, scene_option=opt)
+    cv2.imwrite(str(args.out / "probe_on_skin.png"), r2.render()[:, :, ::-1])
+    for f in sorted(args.out.glob("*.png")):
+        print(f)
+
+
+if __name__ == "__main__":
+    main()
