@@ -2,6 +2,7 @@
 
 from russ_sim.control.impedance import (
     HOME_QPOS,
+    Dynamics,
     ControlOutput,
     ControllerState,
     ImpedanceGains,
@@ -14,5 +15,5 @@ from russ_sim.control.wrench import WrenchEstimate, estimate_wrench, probe_conta
 
 __all__ = [
     "HOME_QPOS", "ControlOutput", "ControllerState", "ImpedanceGains", "Target", "impedance_torques",
-    "robot_index", "ControlLoop", "LoopStep", "WrenchEstimate", "estimate_wrench", "probe_contact_wrench",
+    "robot_index", "Dynamics", "ControlLoop", "LoopStep", "WrenchEstimate", "estimate_wrench", "probe_contact_wrench",
 ]

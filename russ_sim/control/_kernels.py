@@ -62,15 +62,17 @@ def impedance_kernel(
     quat_d: np.ndarray,  # (4,) desired orientation, unit wxyz
     x: np.ndarray,  # (3,) probe position
     R: np.ndarray,  # (3, 3) probe orientation (columns = probe axes in base)
-    J: np.ndarray,  # (6, 7) probe Jacobian [J_p; J_r], base frame
-    Minv_JT: np.ndarray,  # (7, 6) M⁻¹ Jᵀ
-    M_diag: np.ndarray,  # (7,) diagonal of the robot mass matrix
+    jac_full: np.ndarray,  # (6, nv) probe Jacobian [J_p; J_r] over all DoFs, base frame
+    minv_jac_full: np.ndarray,  # (6, nv) rows of (M⁻¹ Jᵀ)ᵀ over all DoFs (mj_solveM of jac_full)
+    M_full: np.ndarray,  # (nv, nv) mass matrix
+    qfrc_bias: np.ndarray,  # (nv,)
+    qpos: np.ndarray,  # (nq,)
+    qvel: np.ndarray,  # (nv,)
+    d0: int,  # first robot DoF (joints 1…7 are consecutive)
+    p0: int,  # first robot qpos address
     v_d: np.ndarray,  # (6,) desired twist, base frame
     f_axial: float,  # N along +z_p
     in_contact: bool,
-    bias: np.ndarray,  # (7,) qfrc_bias
-    q: np.ndarray,
-    qd: np.ndarray,
     q_null: np.ndarray,
     q_low: np.ndarray,
     q_high: np.ndarray,
@@ -81,9 +83,21 @@ def impedance_kernel(
     D_q: np.ndarray,  # out (7, 7)
     err: np.ndarray,  # out (6,) pose error after clipping [x_d − x; rotvec(R_d Rᵀ)]
     flags: np.ndarray,  # out (3,) bool: clipped target, near a joint limit, braking a fast joint
+    q: np.ndarray,  # out (7,) joint positions used
+    qd: np.ndarray,  # out (7,) joint velocities used
+    hold_c: np.ndarray,  # out (7,) c = τ + K_q q + D_q q̇, so that the hold is τ(q, q̇) = c − K_q q − D_q q̇
 ) -> None:
     """Eq. 3 with workspace clipping, null-space posture, joint-limit and speed guards."""
     flags[:] = False
+    J = np.ascontiguousarray(jac_full[:, d0:d0 + 7])
+    Minv_JT = np.ascontiguousarray(minv_jac_full[:, d0:d0 + 7].T)
+    M_diag = np.empty(7)
+    bias = np.empty(7)
+    for j in range(7):
+        q[j] = qpos[p0 + j]
+        qd[j] = qvel[d0 + j]
+        M_diag[j] = M_full[d0 + j, d0 + j]
+        bias[j] = qfrc_bias[d0 + j]
     # Workspace: keep the target inside the reachable shell around the shoulder.
     rel = pos_d - SHOULDER
     dist = np.sqrt(rel @ rel)
@@ -169,6 +183,7 @@ def impedance_kernel(
             brake = M_diag[j] / params[P_BRAKE_TIME]
             tau[j] -= brake * excess
             D_q[j, j] += brake
+    hold_c[:] = tau + K_q @ q + D_q @ qd
 
 
 @njit(cache=True)
@@ -186,11 +201,19 @@ def hold_torque(
 
 @njit(cache=True)
 def wrench_kernel(
-    M_full: np.ndarray, d0: int, qd: np.ndarray, qd_prev: np.ndarray, dt: float, bias: np.ndarray,
-    damping: np.ndarray, tau_meas: np.ndarray, tau_ext_prev: np.ndarray, alpha: float,
-    J: np.ndarray, R: np.ndarray, tau_ext: np.ndarray, wrench_probe: np.ndarray,
+    M_full: np.ndarray, d0: int, qd: np.ndarray, qd_prev: np.ndarray, dt: float, qfrc_bias: np.ndarray,
+    dof_damping: np.ndarray, sensordata: np.ndarray, sensor_adr: np.ndarray, tau_ext_prev: np.ndarray,
+    alpha: float, jac_full: np.ndarray, R: np.ndarray, tau_ext: np.ndarray, wrench_probe: np.ndarray,
 ) -> None:
     """τ_ext = M q̈ + b + D_j q̇ − τ_meas (low-passed), then F = (J Jᵀ)⁻¹ J τ_ext in {p}."""
+    J = np.ascontiguousarray(jac_full[:, d0:d0 + 7])
+    bias = np.empty(7)
+    damping = np.empty(7)
+    tau_meas = np.empty(7)
+    for i in range(7):
+        bias[i] = qfrc_bias[d0 + i]
+        damping[i] = dof_damping[d0 + i]
+        tau_meas[i] = sensordata[sensor_adr[i]]
     for i in range(7):
         s = bias[i] + damping[i] * qd_prev[i] - tau_meas[i]
         for j in range(7):

@@ -108,6 +108,7 @@ class ControlOutput(NamedTuple):
     tau_unclipped: np.ndarray  # (7,) N·m before the torque limits
     stiffness_joint: np.ndarray  # (7, 7) K_q = −∂τ/∂q
     damping_joint: np.ndarray  # (7, 7) D_q = −∂τ/∂q̇
+    hold_constant: np.ndarray  # (7,) c = τ + K_q q + D_q q̇: the hold is τ(q, q̇) = c − K_q q − D_q q̇
 
 
 class RobotIndex(NamedTuple):
@@ -174,12 +175,25 @@ def validate_target(target: Target) -> Target:
     return Target(pos, quat if abs(norm - 1.0) < 1e-12 else quat / norm, force, vel)
 
 
-def probe_jacobian(model: mujoco.MjModel, data: mujoco.MjData, index: RobotIndex) -> np.ndarray:
-    """6×7 Jacobian [J_p; J_r] of the probe site over the robot joints (base frame)."""
-    jac = np.zeros((6, model.nv))
-    mujoco.mj_jacSite(model, data, jac[:3], jac[3:], index.site)
-    d0 = int(index.dof[0])
-    return np.ascontiguousarray(jac[:, d0:d0 + 7])  # robot DoFs are contiguous (robot_index checks)
+class Dynamics:
+    """The MuJoCo terms the law and the wrench estimate read, in reusable buffers.
+
+    `update` fills them from the current `data` (after `mj_forward` or a step): the probe
+    Jacobian over all DoFs, M⁻¹Jᵀ from MuJoCo's own factorisation of M (mj_solveM), and the
+    dense M. The robot's block is uncoupled from the phantom's DoF, so the robot columns
+    are exact.
+    """
+
+    def __init__(self, model: mujoco.MjModel) -> None:
+        self.jac = np.zeros((6, model.nv))
+        self.minv_jac = np.zeros((6, model.nv))
+        self.M = np.zeros((model.nv, model.nv))
+
+    def update(self, model: mujoco.MjModel, data: mujoco.MjData, index: RobotIndex) -> "Dynamics":
+        mujoco.mj_jacSite(model, data, self.jac[:3], self.jac[3:], index.site)
+        mujoco.mj_solveM(model, data, self.minv_jac, self.jac)
+        mujoco.mj_fullM(model, data, self.M)
+        return self
 
 
 def impedance_torques(
@@ -192,7 +206,6 @@ def impedance_torques(
     contact_force: float | None = None,
     dt: float | None = None,
     q_posture: np.ndarray | None = None,
-    jacobian: np.ndarray | None = None,
 ) -> ControlOutput:
     """Joint torques of the Cartesian impedance law (Eq. 3) for the current state.
 
@@ -200,7 +213,6 @@ def impedance_torques(
         estimate); drives the force integral. None leaves the integral unchanged.
     dt: time until the next call (s), for the integral; default the model timestep.
     q_posture: null-space posture (7,), default the `home` keyframe.
-    jacobian: `probe_jacobian` of this very state, when the caller already has it.
     Requires `mj_forward` (or a step) to have run on `data` for the current state.
 
     Besides τ, the output carries the law's joint-space stiffness K_q = −∂τ/∂q and damping
@@ -208,28 +220,16 @@ def impedance_torques(
     first-order hold τ(q, q̇) ≈ τ − K_q (q − q₀) − D_q (q̇ − q̇₀) between updates.
     """
     return _impedance_torques(model, data, validate_target(target), gains, index, state,
-                              contact_force, dt, q_posture, jacobian)
+                              contact_force, dt, q_posture, Dynamics(model).update(model, data, index))
 
 
 def _impedance_torques(
     model: mujoco.MjModel, data: mujoco.MjData, target: Target, gains: ImpedanceGains, index: RobotIndex,
     state: ControllerState, contact_force: float | None, dt: float | None, q_posture: np.ndarray | None,
-    jacobian: np.ndarray | None,
+    dyn: Dynamics,
 ) -> ControlOutput:
-    """`impedance_torques` for an already validated target (the loop validates once per call)."""
+    """`impedance_torques` for a validated target and `dyn` already updated to this state."""
     dt = model.opt.timestep if dt is None else dt
-    d0 = int(index.dof[0])
-    q0 = int(index.qpos[0])
-    J = probe_jacobian(model, data, index) if jacobian is None else jacobian
-    # M⁻¹ Jᵀ from MuJoCo's own factorisation of the mass matrix (robot block: the
-    # phantom's DoF is not coupled to the robot's).
-    jac_full = np.zeros((6, model.nv))
-    jac_full[:, d0:d0 + 7] = J
-    Minv_JT_full = np.empty_like(jac_full)
-    mujoco.mj_solveM(model, data, Minv_JT_full, jac_full)
-    M_full = np.zeros((model.nv, model.nv))
-    mujoco.mj_fullM(model, data, M_full)
-
     # Desired force along +z_p plus the integral correction (only while in contact).
     in_contact = contact_force is not None and contact_force > gains.contact_threshold
     integral = state.force_integral
@@ -241,20 +241,20 @@ def _impedance_torques(
         integral = min(max(integral, -gains.force_integral_max), gains.force_integral_max)
     f_axial = target.force + (integral if target.force > 0 else 0.0)
 
-    q = data.qpos[q0:q0 + 7].copy()
-    qd = data.qvel[d0:d0 + 7].copy()
     tau = np.empty(7)
     K_q = np.empty((7, 7))
     D_q = np.empty((7, 7))
     err = np.empty(6)
     flags = np.zeros(3, dtype=np.bool_)
+    q = np.empty(7)
+    qd = np.empty(7)
+    hold_c = np.empty(7)
     impedance_kernel(
         target.position, target.quat, data.site_xpos[index.site], data.site_xmat[index.site].reshape(3, 3),
-        J, np.ascontiguousarray(Minv_JT_full[:, d0:d0 + 7].T), M_full.diagonal()[d0:d0 + 7].copy(),
+        dyn.jac, dyn.minv_jac, dyn.M, data.qfrc_bias, data.qpos, data.qvel, int(index.dof[0]), int(index.qpos[0]),
         _ZERO6 if target.velocity is None else target.velocity, f_axial, in_contact,
-        data.qfrc_bias[d0:d0 + 7], q, qd, HOME_QPOS if q_posture is None else q_posture,
-        index.q_low, index.q_high, index.velocity_limit, gains.kernel_params,
-        tau, K_q, D_q, err, flags,
+        HOME_QPOS if q_posture is None else q_posture, index.q_low, index.q_high, index.velocity_limit,
+        gains.kernel_params, tau, K_q, D_q, err, flags, q, qd, hold_c,
     )
     tau_c = np.minimum(np.maximum(tau, index.torque_low), index.torque_high)
     return ControlOutput(
@@ -271,4 +271,5 @@ def _impedance_torques(
         tau_unclipped=tau,
         stiffness_joint=K_q,
         damping_joint=D_q,
+        hold_constant=hold_c,
     )

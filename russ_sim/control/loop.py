@@ -22,8 +22,8 @@ from russ_sim.control.impedance import (
     ControllerState,
     ImpedanceGains,
     Target,
+    Dynamics,
     _impedance_torques,
-    probe_jacobian,
     robot_index,
     validate_target,
 )
@@ -70,7 +70,7 @@ class ControlLoop:
         self._a = self.index.actuators
         if not np.all(np.diff(self._a) == 1):
             raise ValueError("the robot's actuators must be contiguous (joint1…joint7 in order)")
-        self._J: np.ndarray | None = None
+        self._dyn = Dynamics(model)
         self.q_posture = q_posture
         # Optional (n, 7) array: when set, every physics step's torques are written to it
         # row by row (benchmarks replay them open loop to time raw mj_step on the same path).
@@ -92,37 +92,36 @@ class ControlLoop:
     def step(self, target: Target, n_control: int = 1) -> LoopStep:
         """Advance `n_control` control periods towards `target`; return the last update."""
         target = validate_target(target)
-        m, d, idx = self.model, self.data, self.index
+        m, d, idx, dyn = self.model, self.data, self.index, self._dyn
+        qpos, qvel, ctrl = d.qpos, d.qvel, d.ctrl
+        q_adr, v_adr, a_adr = self._q.start, self._v.start, int(self._a[0])
+        logging = self.ctrl_log is not None
         for _ in range(n_control):
             if self.last is None:
                 mujoco.mj_forward(m, d)
-                J = probe_jacobian(m, d, idx)
-                est = estimate_wrench(m, d, idx, self.est_state, self.control_dt, jacobian=J)
+                dyn.update(m, d, idx)
+                est = estimate_wrench(m, d, idx, self.est_state, self.control_dt, dyn=dyn)
             else:
-                est, J = self.last.wrench, self._J
+                est = self.last.wrench  # dyn already holds this state (updated after the last step)
             out = _impedance_torques(
                 m, d, target, self.gains, idx, self.ctrl_state,
-                est.contact_force, self.control_dt, self.q_posture, J,
+                est.contact_force, self.control_dt, self.q_posture, dyn,
             )
             self.ctrl_state = out.state
-            d.ctrl[self._a] = out.torque
-            self._log(d)
+            ctrl[a_adr:a_adr + 7] = out.torque
+            if logging:
+                self._log(d)
             mujoco.mj_step(m, d)
-            if self.decimation > 1:
-                tau0, q0, qd0 = out.tau_unclipped, out.q, out.qvel
-                Kq, Dq = out.stiffness_joint, out.damping_joint
-                # τ = c − K_q q − D_q q̇; MuJoCo clamps ctrl to the torque limits (ctrlrange).
-                c = tau0 + Kq @ q0 + Dq @ qd0
-                qpos, qvel, ctrl = d.qpos, d.qvel, d.ctrl
-                q_adr, v_adr, a_adr = self._q.start, self._v.start, int(self._a[0])
-                for _ in range(self.decimation - 1):
-                    hold_torque(c, Kq, Dq, qpos, qvel, ctrl, q_adr, v_adr, a_adr)
-                    if self.ctrl_log is not None:
-                        self._log(d)
-                    mujoco.mj_step(m, d)
-            # After mj_step, data's kinematics are those the next law update reads: share J.
-            self._J = probe_jacobian(m, d, idx)
-            est = estimate_wrench(m, d, idx, est.state, self.control_dt, jacobian=self._J)
+            # Between law updates: τ = c − K_q q − D_q q̇ (MuJoCo clamps ctrl to the torque limits).
+            c, Kq, Dq = out.hold_constant, out.stiffness_joint, out.damping_joint
+            for _ in range(self.decimation - 1):
+                hold_torque(c, Kq, Dq, qpos, qvel, ctrl, q_adr, v_adr, a_adr)
+                if logging:
+                    self._log(d)
+                mujoco.mj_step(m, d)
+            # After mj_step, data's kinematics are those the next law update reads: share them.
+            dyn.update(m, d, idx)
+            est = estimate_wrench(m, d, idx, est.state, self.control_dt, dyn=dyn)
             self.est_state = est.state
             self.last = LoopStep(out, est)
         return self.last

@@ -17,7 +17,7 @@ import mujoco
 import numpy as np
 
 from russ_sim.control._kernels import wrench_kernel
-from russ_sim.control.impedance import RobotIndex, probe_jacobian
+from russ_sim.control.impedance import Dynamics, RobotIndex
 
 _ZERO7 = np.zeros(7)
 
@@ -50,30 +50,29 @@ def estimate_wrench(
     state: WrenchEstimatorState,
     dt: float,
     cutoff_hz: float = 30.0,
-    jacobian: np.ndarray | None = None,
+    dyn: Dynamics | None = None,
 ) -> WrenchEstimate:
     """One update of the estimator, `dt` (s) after the previous one.
 
     q̈ is the mean acceleration over those `dt` seconds, (q̇ − q̇_prev)/dt. Read right
     after `mj_step`, the mass matrix, bias forces, sensors and Jacobian in `data` belong
     to the start of the last physics step and qvel to its end (≤ 1 ms apart).
-    jacobian: `probe_jacobian` of this state, when the caller already has it.
+    dyn: `Dynamics` already updated to this state, when the caller has it.
     """
     if not dt > 0:
         raise ValueError(f"dt must be > 0 s, got {dt!r}")
+    if dyn is None:
+        dyn = Dynamics(model).update(model, data, index)
     d0 = int(index.dof[0])
     qd = data.qvel[d0:d0 + 7].copy()
-    M_full = np.zeros((model.nv, model.nv))
-    mujoco.mj_fullM(model, data, M_full)
-    J = probe_jacobian(model, data, index) if jacobian is None else jacobian
     first = state.qvel_prev is None
     tau_ext = np.empty(7)
     wrench_probe = np.empty(6)
     wrench_kernel(
-        M_full, d0, qd, qd if first else state.qvel_prev, dt, data.qfrc_bias[d0:d0 + 7],
-        model.dof_damping[d0:d0 + 7], data.sensordata[index.torque_sensor_adr],
-        _ZERO7 if first else state.tau_ext, 1.0 if first else 1.0 - math.exp(-2 * math.pi * cutoff_hz * dt),
-        J, data.site_xmat[index.site].reshape(3, 3), tau_ext, wrench_probe,
+        dyn.M, d0, qd, qd if first else state.qvel_prev, dt, data.qfrc_bias, model.dof_damping,
+        data.sensordata, index.torque_sensor_adr, _ZERO7 if first else state.tau_ext,
+        1.0 if first else 1.0 - math.exp(-2 * math.pi * cutoff_hz * dt),
+        dyn.jac, data.site_xmat[index.site].reshape(3, 3), tau_ext, wrench_probe,
     )
     return WrenchEstimate(wrench_probe, tau_ext, WrenchEstimatorState(qd, tau_ext))
 
