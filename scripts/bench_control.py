@@ -138,6 +138,36 @@ def bench_throughput(seconds: float, repeats: int) -> dict:
     return out
 
 
+def bench_free_space() -> dict:
+    """Gravity compensation drift and 50 mm Cartesian steps (the tests' criteria, as figures)."""
+    model = build_model()
+    data = mujoco.MjData(model)
+    reset_to_home(model, data)
+    sid = model.site("flange").id
+    start = data.site_xpos[sid].copy()
+    for _ in range(2000):
+        data.ctrl[:7] = data.qfrc_bias[:7]
+        mujoco.mj_step(model, data)
+    drift = float(np.linalg.norm(data.site_xpos[sid] - start))
+    worst_p, worst_r = 0.0, 0.0
+    for u in ((0, 1, 0), (1, 0, 0), (0, 0, 1), (0.6, -0.6, -0.5)):
+        reset_to_home(model, data)
+        loop = ControlLoop(model, data)
+        p0 = data.site_xpos[loop.index.site].copy()
+        q0 = np.empty(4)
+        mujoco.mju_mat2Quat(q0, data.site_xmat[loop.index.site])
+        tg = Target(p0 + 0.05 * np.asarray(u) / np.linalg.norm(u), q0, 0.0)
+        loop.step(tg, 100)
+        for _ in range(50):
+            loop.step(tg)
+            q = np.empty(4)
+            mujoco.mju_mat2Quat(q, data.site_xmat[loop.index.site])
+            worst_p = max(worst_p, float(np.linalg.norm(data.site_xpos[loop.index.site] - tg.position)))
+            worst_r = max(worst_r, float(np.degrees(2 * np.arccos(min(1.0, abs(q @ q0))))))
+    return {"gravity_drift_2s_mm": 1e3 * drift, "step50_error_after_1s_mm": 1e3 * worst_p,
+            "step50_rotation_after_1s_deg": worst_r}
+
+
 def bench_skin_contact() -> dict:
     """Face-to-skin gap with the heightfield, and the gap a convex-hull collision leaves."""
     import trimesh
@@ -174,7 +204,8 @@ def main() -> int:
     args = ap.parse_args()
     if args.seconds <= 0 or args.repeats < 1:
         ap.error("--seconds must be > 0 and --repeats >= 1")
-    res = {"throughput": bench_throughput(args.seconds, args.repeats), "skin_contact": bench_skin_contact()}
+    res = {"throughput": bench_throughput(args.seconds, args.repeats), "free_space": bench_free_space(),
+           "skin_contact": bench_skin_contact()}
     res["machine"] = {"cpu_count": os.cpu_count(), "platform": platform.platform(), "python": sys.version.split()[0],
                       "mujoco": mujoco.__version__}
     res["settings"] = {"seconds": args.seconds, "repeats": args.repeats, "timestep_s": 0.001}
@@ -188,6 +219,10 @@ def main() -> int:
               f" {t['control100_us']:6.1f} µs {t['control100_rtf']:4.0f}x ({t['control100_over_raw']:.2f}x raw)"
               f" {t['control1000_us']:6.1f} µs {t['control1000_rtf']:4.0f}x ({t['control1000_over_raw']:.2f}x raw)")
     print(f"  law {th['law_us']:.1f} µs per call, wrench estimate {th['wrench_estimate_us']:.1f} µs per call")
+    fs = res["free_space"]
+    print(f"Free space: gravity compensation alone drifts {fs['gravity_drift_2s_mm']:.4f} mm in 2 s; after 50 mm steps "
+          f"(4 directions) the error from 1.0 to 1.5 s stays ≤ {fs['step50_error_after_1s_mm']:.3f} mm and "
+          f"≤ {fs['step50_rotation_after_1s_deg']:.3f}°")
     sc = res["skin_contact"]
     print("Skin contact, 100 mm slide at 10 mm/s with 5 N")
     print(f"  heightfield collision: face vs true skin {sc['hfield_gap_min_mm']:+.2f} … {sc['hfield_gap_max_mm']:+.2f} mm, "

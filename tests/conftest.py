@@ -1,3 +1,5 @@
+import russ_sim  # noqa: F401  (first: picks the headless GL backend before mujoco loads)
+
 import mujoco
 import numpy as np
 import pytest
