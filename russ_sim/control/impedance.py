@@ -29,7 +29,7 @@ import mujoco
 import numpy as np
 
 from russ_sim.control import _kernels as _k
-from russ_sim.control._kernels import SHOULDER, impedance_kernel  # noqa: F401 (SHOULDER re-exported)
+from russ_sim.control._kernels import impedance_kernel
 
 ROBOT_JOINTS = tuple(f"joint{i}" for i in range(1, 8))
 _ZERO6 = np.zeros(6)
