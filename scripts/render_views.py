@@ -23,7 +23,7 @@ from russ_sim.scene.render import make_renderer
 
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("--out", type=Path, default=paths.ASSETS / "renders")
+    ap.add_argument("--out", type=Path, default=paths.ROOT / "docs" / "figures")
     args = ap.parse_args()
     args.out.mkdir(parents=True, exist_ok=True)
     m = build_model()

@@ -1,0 +1,215 @@
+"""Azure Kinect-like RGB-D camera on the scene camera `kinect`.
+
+Colour: the Kinect's 4:3 colour mode (2048×1536, 90°×74.3°, FACTS.md §2), rendered at a
+smaller size by default (512×384) with the same field of view, so intrinsics scale.
+Depth is registered to colour (one pinhole K for both), in metres, 0 = invalid:
+  * random error σ(z) = σ₁·(z / 1 m)² — AMCW time of flight loses signal with distance;
+    σ₁ = 1.5 mm by default (ours; the spec bounds the random error by 17 mm, FACTS.md §2);
+  * 1 mm quantisation (the device reports depth in millimetres);
+  * invalid outside the depth camera's field of view (NFOV 75°×65°, its axis tilted 6°
+    down from the colour camera's; the hexagonal illumination mask is approximated by
+    that rectangle), outside its range (0.5–3.86 m, NFOV unbinned), and at depth edges,
+    where multipath and mixed pixels make the real device drop pixels (depth jump to a neighbour
+    above `edge_threshold`, tested against the 4 neighbours).
+RGB gets a little Gaussian sensor noise. Frames come at `fps` (default 30); between
+frames the last frame is repeated. Ground-truth segmentation (arm / robot+probe / table /
+board / background) is rendered on request, for training labels and oracle ablations.
+
+Camera coordinates follow OpenCV (x right, y down, z forward); MuJoCo's camera looks
+along −z with y up, and `T_base_camera` converts.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import NamedTuple
+
+import mujoco
+import numpy as np
+
+from russ_sim.scene.render import RGBDRenderer
+from russ_sim.transforms import make_transform
+
+# Segmentation classes of the ground-truth label image.
+SEG_CLASSES: dict[str, int] = {"background": 0, "arm": 1, "robot": 2, "table": 3, "board": 4}
+ROBOT_BODIES = ("base", "link1", "link2", "link3", "link4", "link5", "link6", "link7", "probe_holder", "us_probe")
+MAX_SIZE = (2048, 1536)  # the Kinect colour mode this camera models
+_CV_FROM_MJ = np.diag([1.0, -1.0, -1.0])  # OpenCV camera axes from MuJoCo camera axes
+
+
+@dataclass(frozen=True)
+class CameraConfig:
+    """RGB-D settings. Lengths in metres, angles in degrees."""
+
+    width: int = 512
+    height: int = 384
+    fps: float = 30.0
+    depth_noise: bool = True  # False: exact depth, still quantised and masked
+    depth_sigma_1m: float = 0.0015  # random depth error at 1 m (σ ∝ z²)
+    depth_quantum: float = 0.001
+    depth_range: tuple[float, float] = (0.5, 3.86)
+    depth_fov: tuple[float, float] = (75.0, 65.0)  # NFOV horizontal × vertical
+    depth_tilt: float = 6.0  # depth axis tilted down from the colour axis
+    edge_threshold: float = 0.02  # depth jump to a 4-neighbour above this → invalid (mixed pixels)
+    rgb_noise: float = 1.5  # Gaussian sensor noise, grey levels
+    camera: str = "kinect"
+
+    def __post_init__(self) -> None:
+        if not (isinstance(self.width, int) and isinstance(self.height, int)) or self.width <= 0 or self.height <= 0:
+            raise ValueError(f"camera resolution must be positive integers, got {self.width}x{self.height}")
+        if self.width > MAX_SIZE[0] or self.height > MAX_SIZE[1]:
+            raise ValueError(f"camera resolution {self.width}x{self.height} exceeds the Kinect colour mode {MAX_SIZE[0]}x{MAX_SIZE[1]}")
+        if abs(self.width / self.height - 4 / 3) > 0.02:
+            raise ValueError(f"camera resolution must be 4:3 like the Kinect's 2048x1536 mode, got {self.width}x{self.height}")
+        if not self.fps > 0:
+            raise ValueError(f"fps must be > 0, got {self.fps}")
+        for name in ("depth_sigma_1m", "depth_quantum", "edge_threshold", "rgb_noise"):
+            if not getattr(self, name) >= 0:
+                raise ValueError(f"{name} must be >= 0, got {getattr(self, name)}")
+
+
+class RGBDFrame(NamedTuple):
+    time: float  # s, sim time of the capture
+    rgb: np.ndarray  # (H, W, 3) uint8
+    depth: np.ndarray  # (H, W) float32 m, 0 = invalid
+    segmentation: np.ndarray | None  # (H, W) uint8 SEG_CLASSES, ground truth (None unless asked)
+    K: np.ndarray  # (3, 3) pinhole intrinsics of both images (registered)
+
+
+def intrinsics(model: mujoco.MjModel, camera: str, width: int, height: int) -> np.ndarray:
+    """Pinhole K of a MuJoCo camera rendered at width×height (square pixels)."""
+    fovy = np.radians(model.cam_fovy[model.camera(camera).id])
+    f = 0.5 * height / np.tan(0.5 * fovy)
+    return np.array([[f, 0.0, 0.5 * width - 0.5], [0.0, f, 0.5 * height - 0.5], [0.0, 0.0, 1.0]])
+
+
+def camera_pose(model: mujoco.MjModel, data: mujoco.MjData, camera: str = "kinect") -> np.ndarray:
+    """True T_base_camera (OpenCV axes) from MuJoCo — ground truth, not for the pipeline."""
+    cid = model.camera(camera).id
+    return make_transform(data.cam_xmat[cid].reshape(3, 3) @ _CV_FROM_MJ, data.cam_xpos[cid])
+
+
+def depth_to_points(depth: np.ndarray, K: np.ndarray, mask: np.ndarray | None = None) -> np.ndarray:
+    """Back-project valid depth pixels (optionally inside `mask`) to (N, 3) camera points."""
+    depth = np.asarray(depth)
+    valid = depth > 0
+    if mask is not None:
+        valid &= mask
+    v, u = np.nonzero(valid)
+    z = depth[v, u].astype(np.float64)
+    x = (u - K[0, 2]) * z / K[0, 0]
+    y = (v - K[1, 2]) * z / K[1, 1]
+    return np.column_stack([x, y, z])
+
+
+def _geom_classes(model: mujoco.MjModel) -> np.ndarray:
+    """SEG_CLASSES value of every geom id."""
+    cls = np.zeros(model.ngeom, dtype=np.uint8)
+    robot = {model.body(b).id for b in ROBOT_BODIES if _has_body(model, b)}
+    for g in range(model.ngeom):
+        name = model.geom(g).name
+        if model.geom_bodyid[g] in robot:
+            cls[g] = SEG_CLASSES["robot"]
+        elif name.startswith("skin"):
+            cls[g] = SEG_CLASSES["arm"]
+        elif name in ("board", "aruco_marker"):
+            cls[g] = SEG_CLASSES["board"]
+        elif name in ("table", "robot_pedestal"):
+            cls[g] = SEG_CLASSES["table"]
+    return cls
+
+
+def _has_body(model: mujoco.MjModel, name: str) -> bool:
+    try:
+        model.body(name)
+        return True
+    except KeyError:
+        return False
+
+
+class RGBDCamera:
+    """Renders RGB, depth and (on request) segmentation from the scene camera.
+
+    Holds the OpenGL renderer, so make one per model and reuse it. `capture` renders now;
+    `read` returns a new frame only when one is due at `fps`, else the last one.
+    """
+
+    def __init__(self, model: mujoco.MjModel, config: CameraConfig = CameraConfig()) -> None:
+        try:
+            model.camera(config.camera)
+        except KeyError:
+            names = [model.camera(i).name for i in range(model.ncam)]
+            raise ValueError(f"camera {config.camera!r} not in the model; available cameras: {names}") from None
+        self.model = model
+        self.config = config
+        self.K = intrinsics(model, config.camera, config.width, config.height)
+        self._rgbd = RGBDRenderer(model, config.height, config.width)
+        self._geom_class = _geom_classes(model)
+        self._fov_mask = self._depth_fov_mask()
+        self._last: RGBDFrame | None = None
+
+    def close(self) -> None:
+        self._rgbd.close()
+
+    def _depth_fov_mask(self) -> np.ndarray:
+        c = self.config
+        u = np.arange(c.width)
+        v = np.arange(c.height)
+        ax = np.degrees(np.arctan((u - self.K[0, 2]) / self.K[0, 0]))
+        ay = np.degrees(np.arctan((v - self.K[1, 2]) / self.K[1, 1])) - c.depth_tilt  # +y is down
+        return (np.abs(ay)[:, None] <= c.depth_fov[1] / 2) & (np.abs(ax)[None, :] <= c.depth_fov[0] / 2)
+
+
+    def render_segmentation(self, data: mujoco.MjData) -> np.ndarray:
+        """Ground-truth class of every pixel (SEG_CLASSES)."""
+        ids = self._rgbd.render_segmentation(data, self.config.camera)
+        out = np.zeros(ids.shape, dtype=np.uint8)
+        hit = ids >= 0
+        out[hit] = self._geom_class[ids[hit]]
+        return out
+
+    def sense_depth(self, true_depth: np.ndarray, rng: np.random.Generator) -> np.ndarray:
+        """Apply the Kinect-like depth model to an exact depth image (m)."""
+        c = self.config
+        z = true_depth
+        if c.depth_noise and c.depth_sigma_1m > 0:
+            z = z + rng.standard_normal(z.shape, dtype=np.float32) * (np.float32(c.depth_sigma_1m) * z * z)
+        if c.depth_quantum > 0:
+            z = np.round(z / c.depth_quantum) * c.depth_quantum
+        valid = self._fov_mask & (true_depth >= c.depth_range[0]) & (true_depth <= c.depth_range[1])
+        if c.edge_threshold > 0:
+            valid &= _local_range(true_depth) <= c.edge_threshold
+        return np.where(valid, z, 0.0).astype(np.float32)
+
+    def capture(self, data: mujoco.MjData, rng: np.random.Generator, segmentation: bool = False) -> RGBDFrame:
+        """Render a frame of the current state with sensor noise from `rng`."""
+        rgb, true_depth = self._rgbd.render(data, self.config.camera)
+        if self.config.rgb_noise > 0:
+            # Uniform integer noise with the configured standard deviation (a Gaussian
+            # draw of 0.6 M values costs 6 ms; sensor noise this small is not told apart).
+            a = int(round(self.config.rgb_noise * np.sqrt(3.0)))
+            noise = rng.integers(-a, a + 1, size=rgb.shape, dtype=np.int16)
+            rgb = np.clip(rgb.astype(np.int16) + noise, 0, 255).astype(np.uint8)
+        depth = self.sense_depth(true_depth, rng)
+        seg = self.render_segmentation(data) if segmentation else None
+        self._last = RGBDFrame(float(data.time), rgb, depth, seg, self.K)
+        return self._last
+
+    def read(self, data: mujoco.MjData, rng: np.random.Generator, segmentation: bool = False) -> tuple[RGBDFrame, bool]:
+        """(frame, is_new): a fresh capture when one is due at `fps`, else the last frame."""
+        period = 1.0 / self.config.fps
+        if self._last is None or data.time - self._last.time >= period - 1e-9:
+            return self.capture(data, rng, segmentation), True
+        return self._last, False
+
+
+def _local_range(depth: np.ndarray) -> np.ndarray:
+    """Largest depth jump from each pixel to its 4 neighbours (a cheap 3×3 edge test)."""
+    out = np.zeros_like(depth)
+    dv = np.abs(np.diff(depth, axis=0))
+    du = np.abs(np.diff(depth, axis=1))
+    np.maximum(out[1:], dv, out=out[1:])
+    np.maximum(out[:-1], dv, out=out[:-1])
+    np.maximum(out[:, 1:], du, out=out[:, 1:])
+    np.maximum(out[:, :-1], du, out=out[:, :-1])
+    return out

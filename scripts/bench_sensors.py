@@ -1,0 +1,76 @@
+"""Sensor timings at the default settings: ms per frame, median of repeated frames.
+
+    python scripts/bench_sensors.py [--frames 30] [--out FILE.json]
+
+Runs on this machine with its default thread settings; figures come with the settings
+and machine they were taken on.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import platform
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+import russ_sim  # noqa: F401  (first: headless GL backend before mujoco loads)
+
+import mujoco
+import numpy as np
+
+from russ_sim.scene import build_model, reset_to_home
+from russ_sim.sensors import CameraConfig, RGBDCamera
+
+
+def _median_ms(fn, frames: int) -> tuple[float, float]:
+    fn()  # warm
+    t = []
+    for _ in range(frames):
+        t0 = time.perf_counter()
+        fn()
+        t.append(time.perf_counter() - t0)
+    t = np.array(t) * 1e3
+    return float(np.median(t)), float(np.percentile(t, 90) - np.percentile(t, 10))
+
+
+def main() -> int:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--frames", type=int, default=30, help="frames timed per figure (default 30)")
+    ap.add_argument("--out", type=Path, default=None, help="also write the figures as JSON")
+    args = ap.parse_args()
+    if args.frames < 1:
+        ap.error("--frames must be >= 1")
+    model = build_model()
+    data = mujoco.MjData(model)
+    reset_to_home(model, data)
+    rng = np.random.default_rng(0)
+    cfg = CameraConfig()
+    cam = RGBDCamera(model, cfg)
+    res = {}
+    res["rgbd_capture_ms"] = _median_ms(lambda: cam.capture(data, rng), args.frames)
+    res["rgbd_render_only_ms"] = _median_ms(lambda: cam._rgbd.render(data, cfg.camera), args.frames)
+    res["segmentation_ms"] = _median_ms(lambda: cam.render_segmentation(data), args.frames)
+    cam.close()
+    print(f"Sensors at default settings (median of {args.frames} frames; spread = p90 − p10)")
+    print(f"  RGB-D {cfg.width}x{cfg.height} capture (render + depth model + noise): "
+          f"{res['rgbd_capture_ms'][0]:.1f} ms (±{res['rgbd_capture_ms'][1]:.1f})   goal ≤ 25 ms")
+    print(f"    of which the one-pass RGB + depth render: {res['rgbd_render_only_ms'][0]:.1f} ms")
+    print(f"  ground-truth segmentation (on request): {res['segmentation_ms'][0]:.1f} ms")
+    if args.out:
+        out = {"figures_ms": res, "settings": {"camera": cfg.__dict__},
+               "machine": {"cpu_count": os.cpu_count(), "platform": platform.platform(), "mujoco": mujoco.__version__}}
+        args.out.parent.mkdir(parents=True, exist_ok=True)
+        fd, tmp = tempfile.mkstemp(dir=args.out.parent, suffix=".tmp")
+        with os.fdopen(fd, "w") as f:
+            json.dump(out, f, indent=2, default=str)
+        os.replace(tmp, args.out)
+        print(f"wrote {args.out}")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
