@@ -25,6 +25,8 @@ import numpy as np
 from russ_sim.scene import build_model, reset_to_home
 from russ_sim.sensors import CameraConfig, RGBDCamera
 
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+
 
 def _median_ms(fn, frames: int) -> tuple[float, float]:
     fn()  # warm
@@ -55,11 +57,35 @@ def main() -> int:
     res["rgbd_render_only_ms"] = _median_ms(lambda: cam._rgbd.render(data, cfg.camera), args.frames)
     res["segmentation_ms"] = _median_ms(lambda: cam.render_segmentation(data), args.frames)
     cam.close()
+
+    # Confidence maps on a 550×375 B-mode-like frame (speckle, lumen, lateral shadow), and
+    # on the next frame warm-started from the previous map, as in the loop.
+    from speckle_frames import speckle_image  # scripts/ helper, shared with the tests
+
+    from russ_sim.sensors.confidence import confidence_map
+
+    img0 = speckle_image(seed=0, shadow_cols=60, lumen=((250, 190), 40))
+    img1 = speckle_image(seed=1, shadow_cols=60, lumen=((252, 190), 40))
+    reps = max(3, args.frames // 10)
+    exact0 = confidence_map(img0, method="exact")
+    exact1 = confidence_map(img1, method="exact")
+    res["confidence_exact_ms"] = _median_ms(lambda: confidence_map(img1, method="exact"), reps)
+    res["confidence_fast_cold_ms"] = _median_ms(lambda: confidence_map(img1, method="fast"), reps)
+    res["confidence_fast_warm_ms"] = _median_ms(lambda: confidence_map(img1, method="fast", initial=exact0), reps)
+    cold = np.abs(confidence_map(img1, method="fast") - exact1)
+    warm = np.abs(confidence_map(img1, method="fast", initial=exact0) - exact1)
+    res["confidence_fast_cold_error"] = (float(cold.mean()), float(cold.max()))
+    res["confidence_fast_warm_error"] = (float(warm.mean()), float(warm.max()))
     print(f"Sensors at default settings (median of {args.frames} frames; spread = p90 − p10)")
     print(f"  RGB-D {cfg.width}x{cfg.height} capture (render + depth model + noise): "
           f"{res['rgbd_capture_ms'][0]:.1f} ms (±{res['rgbd_capture_ms'][1]:.1f})   goal ≤ 25 ms")
     print(f"    of which the one-pass RGB + depth render: {res['rgbd_render_only_ms'][0]:.1f} ms")
     print(f"  ground-truth segmentation (on request): {res['segmentation_ms'][0]:.1f} ms")
+    print(f"  confidence map 550x375, exact (SuperLU): {res['confidence_exact_ms'][0]:.0f} ms")
+    print(f"  confidence map 550x375, fast from scratch: {res['confidence_fast_cold_ms'][0]:.0f} ms, "
+          f"error vs exact mean {res['confidence_fast_cold_error'][0]:.4f} / max {res['confidence_fast_cold_error'][1]:.4f}")
+    print(f"  confidence map 550x375, fast warm-started from the previous frame: {res['confidence_fast_warm_ms'][0]:.0f} ms, "
+          f"error mean {res['confidence_fast_warm_error'][0]:.4f} / max {res['confidence_fast_warm_error'][1]:.4f}   goal ≤ 50 ms")
     if args.out:
         out = {"figures_ms": res, "settings": {"camera": cfg.__dict__},
                "machine": {"cpu_count": os.cpu_count(), "platform": platform.platform(), "mujoco": mujoco.__version__}}

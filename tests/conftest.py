@@ -29,3 +29,9 @@ ALL_SCENES = {
     "robot+probe": SceneConfig(with_phantom=False),
     "full": SceneConfig(),
 }
+
+# Shared test-image helpers live in scripts/ (the benchmark uses them too).
+import sys as _sys
+from pathlib import Path as _Path
+
+_sys.path.insert(0, str(_Path(__file__).resolve().parents[1] / "scripts"))

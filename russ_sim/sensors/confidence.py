@@ -1,0 +1,310 @@
+"""Ultrasound confidence maps by random walks (Karamalis et al., MedIA 16(6), 2012).
+
+Formulation of the public reference code (FACTS.md §3, confMap.m and friends):
+  1. image normalised to [0, 1], then multiplied by the attenuation weight
+     W = 1 − exp(−α·d), d the depth normalised to [0, 1];
+  2. 8-neighbour lattice; edge value s = |A_i − A_j| normalised to [0, 1];
+  3. γ added to every NON-vertical edge (horizontal and diagonal alike), then s
+     normalised to [0, 1] again — as the MATLAB code does (one public port adds γ to the
+     vertical edges instead; not this one);
+  4. weights w = exp(−β s) + 1e-5, Laplacian L = D − W;
+  5. Dirichlet seeds: the whole top row = 1 (the transducer), the whole bottom row = 0;
+     the map is the random-walk probability x of the unseeded pixels, L_U x = −Bᵀ m.
+Defaults α = 2, β = 90, γ = 0.05.
+
+Two solvers of the SAME linear system:
+  * "exact": SuperLU direct sparse solve at full resolution (the reference, ~1–3 s);
+  * "fast": conjugate gradients preconditioned by exact solves along every image column
+    (the vertical chains carry the strong couplings; horizontal and diagonal edges carry
+    the γ penalty), compiled with numba, stopped at a relative residual of `tol`. Its
+    error against "exact" is measured in tests/test_confidence.py and
+    scripts/bench_sensors.py. Solving a downsampled image instead is not a valid shortcut
+    (mean error 0.17–0.24, FACTS.md §9): the full-resolution system is solved.
+"""
+
+from __future__ import annotations
+
+from typing import NamedTuple
+
+import numpy as np
+import scipy.sparse as sp
+from numba import njit
+from scipy.sparse.linalg import spsolve
+
+EPSILON = 1e-5  # added to every weight (reference code: 10e-6)
+METHODS = ("fast", "exact")
+
+
+class EdgeWeights(NamedTuple):
+    """Random-walk weights of the 8-neighbour lattice of an H×W image."""
+
+    vertical: np.ndarray  # (H−1, W): (i, j)–(i+1, j)
+    horizontal: np.ndarray  # (H, W−1): (i, j)–(i, j+1)
+    diag_down_right: np.ndarray  # (H−1, W−1): (i, j)–(i+1, j+1)
+    diag_down_left: np.ndarray  # (H−1, W−1): (i, j+1)–(i+1, j)
+
+
+def edge_weights(image: np.ndarray, alpha: float = 2.0, beta: float = 90.0, gamma: float = 0.05) -> EdgeWeights:
+    """Steps 1–4 of the reference formulation (see the module docstring)."""
+    a = np.asarray(image, dtype=np.float64)
+    lo, hi = a.min(), a.max()
+    a = (a - lo) / (hi - lo) if hi > lo else np.zeros_like(a)
+    depth = np.linspace(0.0, 1.0, a.shape[0])[:, None]
+    a = a * (1.0 - np.exp(-alpha * depth))
+    s_v = np.abs(a[1:, :] - a[:-1, :])
+    s_h = np.abs(a[:, 1:] - a[:, :-1])
+    s_d1 = np.abs(a[1:, 1:] - a[:-1, :-1])
+    s_d2 = np.abs(a[1:, :-1] - a[:-1, 1:])
+    s_max = max(s_v.max(), s_h.max(), s_d1.max(), s_d2.max())
+    if s_max > 0:
+        s_v, s_h, s_d1, s_d2 = s_v / s_max, s_h / s_max, s_d1 / s_max, s_d2 / s_max
+    s_h, s_d1, s_d2 = s_h + gamma, s_d1 + gamma, s_d2 + gamma  # non-vertical edges only
+    s_max = max(s_v.max(), s_h.max(), s_d1.max(), s_d2.max())
+    if s_max > 0:
+        s_v, s_h, s_d1, s_d2 = s_v / s_max, s_h / s_max, s_d1 / s_max, s_d2 / s_max
+    return EdgeWeights(*(np.exp(-beta * s) + EPSILON for s in (s_v, s_h, s_d1, s_d2)))
+
+
+def _check_image(image: np.ndarray) -> np.ndarray:
+    a = np.asarray(image)
+    if a.ndim != 2 or a.shape[0] < 3 or a.shape[1] < 2:
+        raise ValueError(f"image must be a 2-D array (rows = depth) of at least 3×2 pixels, got shape {a.shape}")
+    if not np.all(np.isfinite(a)):
+        raise ValueError("image contains NaN or infinite values")
+    return a
+
+
+def confidence_map(
+    image: np.ndarray,
+    alpha: float = 2.0,
+    beta: float = 90.0,
+    gamma: float = 0.05,
+    method: str = "fast",
+    tol: float = 1e-5,
+    initial: np.ndarray | None = None,
+) -> np.ndarray:
+    """Confidence in [0, 1] per pixel, same shape as `image` (rows = depth).
+
+    method: "fast" (preconditioned CG, default) or "exact" (direct sparse solve).
+    tol: relative residual at which "fast" stops. initial: a previous map of the same
+    shape to start "fast" from (consecutive frames of a sweep are similar).
+    """
+    if method not in METHODS:
+        raise ValueError(f"method must be one of {METHODS}, got {method!r}")
+    a = _check_image(image)
+    w = edge_weights(a, alpha, beta, gamma)
+    H, W = a.shape
+    if method == "exact":
+        x = _solve_exact(w, H, W)
+    else:
+        x0 = None
+        if initial is not None:
+            initial = np.asarray(initial, dtype=np.float64)
+            if initial.shape != a.shape:
+                raise ValueError(f"initial must have the image's shape {a.shape}, got {initial.shape}")
+            x0 = np.ascontiguousarray(initial[1:-1])
+        x = _solve_fast(w, H, W, tol, x0)
+    out = np.empty((H, W), dtype=np.float32)
+    out[0] = 1.0
+    out[-1] = 0.0
+    out[1:-1] = np.clip(x, 0.0, 1.0)
+    return out
+
+
+def _degree(w: EdgeWeights, H: int, W: int) -> np.ndarray:
+    deg = np.zeros((H, W))
+    deg[1:, :] += w.vertical
+    deg[:-1, :] += w.vertical
+    deg[:, 1:] += w.horizontal
+    deg[:, :-1] += w.horizontal
+    deg[1:, 1:] += w.diag_down_right
+    deg[:-1, :-1] += w.diag_down_right
+    deg[1:, :-1] += w.diag_down_left
+    deg[:-1, 1:] += w.diag_down_left
+    return deg
+
+
+def _rhs(w: EdgeWeights, H: int, W: int) -> np.ndarray:
+    """Weights from the first unseeded row to the top seeds (value 1); bottom seeds are 0."""
+    b = np.zeros((H - 2, W))
+    b[0, :] += w.vertical[0, :]
+    b[0, 1:] += w.diag_down_right[0, :]  # (0, j−1)–(1, j)
+    b[0, :-1] += w.diag_down_left[0, :]  # (0, j+1)–(1, j)
+    return b
+
+
+def _solve_exact(w: EdgeWeights, H: int, W: int) -> np.ndarray:
+    """Assemble L_U over the unseeded rows 1…H−2 and solve it directly (SuperLU)."""
+    n_rows = H - 2
+    idx = np.arange(n_rows * W).reshape(n_rows, W)
+    rows, cols, vals = [], [], []
+
+    def couple(a_idx: np.ndarray, b_idx: np.ndarray, weight: np.ndarray) -> None:
+        rows.extend([a_idx.ravel(), b_idx.ravel()])
+        cols.extend([b_idx.ravel(), a_idx.ravel()])
+        vals.extend([-weight.ravel(), -weight.ravel()])
+
+    couple(idx[:-1, :], idx[1:, :], w.vertical[1:-1, :])
+    couple(idx[:, :-1], idx[:, 1:], w.horizontal[1:-1, :])
+    couple(idx[:-1, :-1], idx[1:, 1:], w.diag_down_right[1:-1, :])
+    couple(idx[:-1, 1:], idx[1:, :-1], w.diag_down_left[1:-1, :])
+    deg = _degree(w, H, W)[1:-1]
+    rows.append(idx.ravel())
+    cols.append(idx.ravel())
+    vals.append(deg.ravel())
+    L = sp.csc_matrix((np.concatenate(vals), (np.concatenate(rows), np.concatenate(cols))), shape=(idx.size, idx.size))
+    x = spsolve(L, _rhs(w, H, W).ravel(), permc_spec="MMD_AT_PLUS_A")
+    return x.reshape(n_rows, W)
+
+
+def _solve_fast(w: EdgeWeights, H: int, W: int, tol: float, x0: np.ndarray | None) -> np.ndarray:
+    deg = _degree(w, H, W)[1:-1]
+    b = _rhs(w, H, W)
+    x = np.zeros((H - 2, W)) if x0 is None else x0.copy()
+    _pcg_column_lines(
+        np.ascontiguousarray(w.vertical), np.ascontiguousarray(w.horizontal),
+        np.ascontiguousarray(w.diag_down_right), np.ascontiguousarray(w.diag_down_left),
+        deg, b, x, tol, 500,
+    )
+    return x
+
+
+@njit(cache=True)
+def _apply_L(x, wv, wh, wd1, wd2, deg, out):
+    """out = L_U x over the unseeded rows (x row r is image row r + 1)."""
+    n, W = x.shape
+    for r in range(n):
+        i = r + 1  # image row
+        for j in range(W):
+            s = deg[r, j] * x[r, j]
+            if r > 0:
+                s -= wv[i - 1, j] * x[r - 1, j]
+                if j > 0:
+                    s -= wd1[i - 1, j - 1] * x[r - 1, j - 1]
+                if j < W - 1:
+                    s -= wd2[i - 1, j] * x[r - 1, j + 1]
+            if r < n - 1:
+                s -= wv[i, j] * x[r + 1, j]
+                if j < W - 1:
+                    s -= wd1[i, j] * x[r + 1, j + 1]
+                if j > 0:
+                    s -= wd2[i, j - 1] * x[r + 1, j - 1]
+            if j > 0:
+                s -= wh[i, j - 1] * x[r, j - 1]
+            if j < W - 1:
+                s -= wh[i, j] * x[r, j + 1]
+            out[r, j] = s
+
+
+@njit(cache=True)
+def _column_factor(wv, deg, cp, inv_denom):
+    """Thomas-algorithm factors of every column's tridiagonal vertical-chain system.
+    Interior row r couples to r+1 through wv[r+1, j] (image rows r+1 and r+2)."""
+    n, W = deg.shape
+    for j in range(W):
+        inv_denom[0, j] = 1.0 / deg[0, j]
+        cp[0, j] = -wv[1, j] * inv_denom[0, j] if n > 1 else 0.0
+    for r in range(1, n):
+        for j in range(W):
+            denom = deg[r, j] + wv[r, j] * cp[r - 1, j]
+            inv_denom[r, j] = 1.0 / denom
+            cp[r, j] = (-wv[r + 1, j] * inv_denom[r, j]) if r < n - 1 else 0.0
+
+
+@njit(cache=True)
+def _column_solve(rv, wv, cp, inv_denom, out):
+    """out = (column-chain part of L_U)⁻¹ rv, all columns at once, row by row."""
+    n, W = rv.shape
+    for j in range(W):
+        out[0, j] = rv[0, j] * inv_denom[0, j]
+    for r in range(1, n):
+        for j in range(W):
+            out[r, j] = (rv[r, j] + wv[r, j] * out[r - 1, j]) * inv_denom[r, j]
+    for r in range(n - 2, -1, -1):
+        for j in range(W):
+            out[r, j] -= cp[r, j] * out[r + 1, j]
+
+
+@njit(cache=True)
+def _dot(a, b):
+    s = 0.0
+    for i in range(a.shape[0]):
+        for j in range(a.shape[1]):
+            s += a[i, j] * b[i, j]
+    return s
+
+
+@njit(cache=True)
+def _pcg_column_lines(wv, wh, wd1, wd2, deg, b, x, tol, max_iter):
+    """Preconditioned CG on L_U x = b, in place on x; returns the iteration count."""
+    n, W = b.shape
+    r = np.empty_like(b)
+    _apply_L(x, wv, wh, wd1, wd2, deg, r)
+    for i in range(n):
+        for j in range(W):
+            r[i, j] = b[i, j] - r[i, j]
+    z = np.empty_like(b)
+    cp = np.empty_like(b)
+    inv_denom = np.empty_like(b)
+    _column_factor(wv, deg, cp, inv_denom)
+    _column_solve(r, wv, cp, inv_denom, z)
+    p = z.copy()
+    rz = _dot(r, z)
+    stop = (tol * tol) * _dot(b, b)
+    Ap = np.empty_like(b)
+    it = 0
+    while it < max_iter and _dot(r, r) > stop:
+        _apply_L(p, wv, wh, wd1, wd2, deg, Ap)
+        alpha = rz / _dot(p, Ap)
+        for i in range(n):
+            for j in range(W):
+                x[i, j] += alpha * p[i, j]
+                r[i, j] -= alpha * Ap[i, j]
+        _column_solve(r, wv, cp, inv_denom, z)
+        rz_new = _dot(r, z)
+        beta = rz_new / rz
+        for i in range(n):
+            for j in range(W):
+                p[i, j] = z[i, j] + beta * p[i, j]
+        rz = rz_new
+        it += 1
+    return it
+
+
+class CorrectionAngle(NamedTuple):
+    theta: float  # rad; rotate the probe by R_p' = R_p · R_x(theta) (see correction_angle)
+    barycenter: tuple[float, float]  # (row h, column w) in pixels, Eq. 4
+    coupled_fraction: float  # share of pixels at or above T_com
+    valid: bool  # False when no pixel reaches T_com (theta is then 0)
+
+
+def correction_angle(confidence: np.ndarray, t_com: float = 0.5) -> CorrectionAngle:
+    """In-plane correction angle from a confidence map (paper Eq. 4).
+
+    The map is binarised at `t_com` (the paper gives no value; 0.5 is ours), its barycenter
+    ζ_c = (1/ℵ_c) Σ C(h, w)·[h, w] taken over the binary image, and θ_c is the angle
+    between the image's vertical and the line from the top-centre pixel to ζ_c.
+
+    Sign convention (ours, against the probe's x axis): column w grows towards −y_p (Eq. 2:
+    y_p = −(L_p/W_us)·w + L_p/2), so a barycenter right of centre means the well-coupled
+    side is −y_p and θ_c > 0. Rotating the probe about its own x axis by +θ_c, i.e.
+    R_p' = R_p · R_x(θ_c), turns the beam towards that side and presses the lifted +y_p
+    edge of the face down into the skin. (Eq. 5 of the paper writes R_x(−η θ_c) in its own,
+    unstated convention; with ours the update is R_x(+η θ_c).)
+    """
+    c = np.asarray(confidence, dtype=np.float64)
+    if c.ndim != 2:
+        raise ValueError(f"confidence must be a 2-D map, got shape {c.shape}")
+    if not 0.0 < t_com < 1.0:
+        raise ValueError(f"t_com must be in (0, 1), got {t_com}")
+    binary = c >= t_com
+    total = binary.sum()
+    H, W = c.shape
+    if total == 0:
+        return CorrectionAngle(0.0, (float("nan"), float("nan")), 0.0, False)
+    rows, cols = np.nonzero(binary)
+    h = rows.mean()
+    w = cols.mean()
+    top_centre = (W - 1) / 2.0
+    theta = float(np.arctan2(w - top_centre, h))  # pixels are square (0.1 mm × 0.1 mm)
+    return CorrectionAngle(theta, (float(h), float(w)), float(total / binary.size), True)
