@@ -58,6 +58,19 @@ def main() -> int:
     res["segmentation_ms"] = _median_ms(lambda: cam.render_segmentation(data), args.frames)
     cam.close()
 
+    # B-mode of the probe pressed on the arm above the artery.
+    from russ_sim.bench.contact import _approach, _skin_point, phantom_pose, probe_down_quat
+    from russ_sim.control import ControlLoop
+    from russ_sim.phantom import ArmPhantom
+    from russ_sim.sensors import UltrasoundProbe
+
+    R, p = phantom_pose(model, data)
+    ph = ArmPhantom()
+    centre = ph.artery_centerline(np.array([-0.12]))[0]
+    _approach(ControlLoop(model, data), _skin_point(ph, R, p, -0.12, centre[1]), probe_down_quat(R), 5.0)
+    probe = UltrasoundProbe(model)
+    res["bmode_ms"] = _median_ms(lambda: probe.render(data), args.frames)
+
     # Confidence maps on a 550×375 B-mode-like frame (speckle, lumen, lateral shadow), and
     # on the next frame warm-started from the previous map, as in the loop.
     from speckle_frames import speckle_image  # scripts/ helper, shared with the tests
@@ -81,6 +94,7 @@ def main() -> int:
           f"{res['rgbd_capture_ms'][0]:.1f} ms (±{res['rgbd_capture_ms'][1]:.1f})   goal ≤ 25 ms")
     print(f"    of which the one-pass RGB + depth render: {res['rgbd_render_only_ms'][0]:.1f} ms")
     print(f"  ground-truth segmentation (on request): {res['segmentation_ms'][0]:.1f} ms")
+    print(f"  B-mode 375x550 (probe pressed on the arm): {res['bmode_ms'][0]:.1f} ms   goal ≤ 10 ms")
     print(f"  confidence map 550x375, exact (SuperLU): {res['confidence_exact_ms'][0]:.0f} ms")
     print(f"  confidence map 550x375, fast from scratch: {res['confidence_fast_cold_ms'][0]:.0f} ms, "
           f"error vs exact mean {res['confidence_fast_cold_error'][0]:.4f} / max {res['confidence_fast_cold_error'][1]:.4f}")

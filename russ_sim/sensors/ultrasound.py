@@ -1,0 +1,245 @@
+"""Synthetic B-mode of the linear probe, from the phantom's "CT" in its own frame.
+
+Image plane (paper Eq. 1–2): 375 × 550 px, 0.1 mm/px, pixel (u, v) ↦ {p} point
+x_p = 0, y_p = −(L_p/W)·u + L_p/2, z_p = (D/H)·v + ε0. Points go to the phantom frame
+with the true poses (this is the sensor's physics), so the image moves with the phantom.
+
+Per scanline (image column):
+  * coupling — the column is coupled only where the element face touches the skin
+    (height of the face above the indented skin ≤ `coupling_gap`); an uncoupled column
+    shows the face–air reverberation (bright bands just under the face) and nothing
+    below, since air reflects everything;
+  * compression — where the face sinks δ into the skin, the anatomy is shifted up by δ
+    (deep), the skin staying under the face: lookup depth s − δ·exp(−s/λ);
+  * tissue — labels from the CT (nearest voxel), the artery from its analytic centreline
+    (exact lumen radius; the ground-truth vessel mask of the frame);
+  * echoes — per-tissue echogenicity × a scatterer field fixed to the tissue (hashed
+    from the phantom-frame position: same anatomy ⇒ same speckle), plus specular echoes
+    where the acoustic impedance jumps along the beam (R = ((Z₂−Z₁)/(Z₂+Z₁))²), with
+    transmission (1 − R) and two-way attenuation 2·α·f·depth accumulated down the
+    scanline (bone: strong reflection and 15 dB/cm/MHz ⇒ shadow below);
+  * imaging — baseband (I/Q) point-spread function, Gaussian with the axial and lateral
+    resolution below, on complex scatterers; envelope detection (Rayleigh speckle), time-
+    gain compensation for 0.5 dB/cm/MHz soft tissue, log compression over `dynamic_range`.
+Tissue numbers: FACTS.md §4 (speed, impedance, attenuation); echogenicities are ours.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from functools import lru_cache
+from typing import NamedTuple
+
+import mujoco
+import numpy as np
+from scipy.interpolate import RegularGridInterpolator
+from scipy.ndimage import convolve1d
+
+from russ_sim.phantom import LABELS, ArmPhantom
+from russ_sim.phantom.files import LabelVolume, load_ct
+
+# Per label: impedance Z (MRayl), attenuation α (dB/cm/MHz), echogenicity (relative).
+#                         air   skin  fat   muscle bone  wall  blood  board
+TISSUE_Z = np.array([0.0004, 1.99, 1.39, 1.68, 6.50, 1.75, 1.61, 3.0])
+TISSUE_ALPHA = np.array([0.0, 0.35, 0.63, 1.20, 15.0, 1.20, 0.15, 5.0])
+TISSUE_ECHO = np.array([0.0, 1.6, 0.45, 1.0, 0.3, 1.8, 0.015, 0.0])
+SOFT_TISSUE_ALPHA = 0.5  # dB/cm/MHz, what the TGC compensates
+
+
+@dataclass(frozen=True)
+class UltrasoundConfig:
+    """Linear probe and B-mode settings (paper: 37.5 mm × 55 mm, 7.6 MHz, 50 fps)."""
+
+    width: int = 375
+    height: int = 550
+    aperture: float = 0.0375  # L_p, m
+    depth: float = 0.055  # D, m
+    eps0: float = 0.0  # ε0: image top below the element face, m
+    frequency: float = 7.6e6  # Hz
+    fps: float = 50.0
+    axial_resolution: float = 0.0003  # m, FWHM of the pulse envelope
+    lateral_resolution: float = 0.0006  # m, FWHM of the beam
+    coupling_gap: float = 0.0003  # m: face farther than this above the skin ⇒ uncoupled
+    conformity: float = 1.5  # tissue fills gaps up to this × the indentation (ours)
+    compression_depth: float = 0.005  # λ, m
+    dynamic_range: float = 60.0  # dB
+    seed: int = 0  # scatterer field
+
+    def __post_init__(self) -> None:
+        if not (isinstance(self.width, int) and isinstance(self.height, int)) or self.width <= 1 or self.height <= 1:
+            raise ValueError(f"B-mode resolution must be integers > 1, got {self.width}x{self.height}")
+        for name in ("aperture", "depth", "frequency", "fps", "axial_resolution", "lateral_resolution",
+                     "compression_depth", "dynamic_range"):
+            if not getattr(self, name) > 0:
+                raise ValueError(f"{name} must be > 0, got {getattr(self, name)}")
+        if self.coupling_gap < 0 or not np.isfinite(self.eps0):
+            raise ValueError("coupling_gap must be >= 0 and eps0 finite")
+
+
+class BModeFrame(NamedTuple):
+    time: float  # s
+    image: np.ndarray  # (H, W) uint8
+    vessel_mask: np.ndarray  # (H, W) bool, ground truth lumen
+    coupled: np.ndarray  # (W,) bool per scanline
+
+
+@lru_cache(maxsize=1)
+def _skin_height_grid(step: float = 0.0005) -> RegularGridInterpolator:
+    """Analytic skin height seen from above on a fine grid (built once, ~1 s)."""
+    ph = ArmPhantom()
+    half = ph.params.length / 2
+    xs = np.arange(-half, half + 1e-12, step)
+    ys = np.arange(-0.06, 0.06 + 1e-12, step)
+    return RegularGridInterpolator((xs, ys), ph.top_height(xs, ys), bounds_error=False, fill_value=0.0)
+
+
+def _hash_normal(ix: np.ndarray, iy: np.ndarray, iz: np.ndarray, seed: int) -> np.ndarray:
+    """A standard normal value per integer voxel, a pure function of (ix, iy, iz, seed)."""
+    h = (ix.astype(np.uint64) * np.uint64(0x9E3779B97F4A7C15)) ^ (iy.astype(np.uint64) * np.uint64(0xC2B2AE3D27D4EB4F))
+    h ^= iz.astype(np.uint64) * np.uint64(0x165667B19E3779F9) + np.uint64(seed * 0x27D4EB2F165667C5 & 0xFFFFFFFFFFFFFFFF)
+    h ^= h >> np.uint64(31)
+    h *= np.uint64(0xBF58476D1CE4E5B9)
+    h ^= h >> np.uint64(27)
+    u1 = ((h >> np.uint64(11)) & np.uint64((1 << 26) - 1)).astype(np.float64) / float(1 << 26)
+    u2 = (h & np.uint64((1 << 11) - 1)).astype(np.float64) / float(1 << 11)
+    return np.sqrt(-2.0 * np.log(u1 + 1e-12)) * np.cos(2 * np.pi * u2)
+
+
+class UltrasoundProbe:
+    """Renders B-mode frames of the phantom from the probe pose in a MuJoCo state."""
+
+    def __init__(self, model: mujoco.MjModel, config: UltrasoundConfig = UltrasoundConfig(),
+                 ct: LabelVolume | None = None) -> None:
+        self.model = model
+        self.config = config
+        self.ct = ct or load_ct()
+        self.phantom = ArmPhantom()
+        self._skin = _skin_height_grid()
+        c = config
+        u = np.arange(c.width)
+        v = np.arange(c.height)
+        self.y_p = -(c.aperture / c.width) * u + c.aperture / 2  # Eq. 2
+        self.s = (c.depth / c.height) * v + c.eps0  # depth below the face along z_p
+        self.dz = c.depth / c.height
+        self._site = model.site("probe").id
+        self._phantom = model.body("phantom").id
+        self._indent = model.jnt_qposadr[model.joint("tissue_indentation").id]
+        stations = self.phantom.artery_stations(881)
+        centre = self.phantom.artery_centerline(stations)
+        self._art_x, self._art_y, self._art_z = stations, centre[:, 1], centre[:, 2]
+        self._art_r = self.phantom.artery_radius(stations)
+        self._psf_axial, self._psf_lateral = self._psf()
+        self._last: BModeFrame | None = None
+
+    def _psf(self):
+        c = self.config
+        dz = self.dz
+        sig_z = c.axial_resolution / 2.355
+        sig_y = c.lateral_resolution / 2.355
+        # Baseband (I/Q) PSF: the 7.6 MHz carrier is demodulated away (at 0.1 mm/px it would
+        # alias: its round-trip period is 0.1 mm); the scatterers carry the phase instead.
+        z = np.arange(-int(3 * sig_z / dz) - 1, int(3 * sig_z / dz) + 2) * dz
+        env = np.exp(-0.5 * (z / sig_z) ** 2)
+        dy = c.aperture / c.width
+        y = np.arange(-int(3 * sig_y / dy) - 1, int(3 * sig_y / dy) + 2) * dy
+        lat = np.exp(-0.5 * (y / sig_y) ** 2)
+        return env, lat / lat.sum()
+
+    def plane_points(self, data: mujoco.MjData) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """Phantom-frame origin of each scanline's face point, the beam and lateral axes."""
+        pos = data.site_xpos[self._site]
+        R_bp = data.site_xmat[self._site].reshape(3, 3)
+        if not (np.all(np.isfinite(pos)) and np.all(np.isfinite(R_bp))):
+            raise ValueError("probe pose is not finite (NaN or inf in the MuJoCo state)")
+        R_bph = data.xmat[self._phantom].reshape(3, 3)
+        p_ph = R_bph.T @ (pos - data.xpos[self._phantom])
+        R = R_bph.T @ R_bp  # probe axes in the phantom frame
+        face = p_ph[None, :] + self.y_p[:, None] * R[:, 1][None, :]
+        return face, R[:, 2], R[:, 1]
+
+    def render(self, data: mujoco.MjData) -> BModeFrame:
+        """One B-mode frame of the current state."""
+        c = self.config
+        face, beam, _ = self.plane_points(data)
+        indent = -float(data.qpos[self._indent])  # ≥ 0 when pressed (tissue surface down)
+        skin = self._skin(face[:, :2])
+        gap = face[:, 2] - skin  # face height above the undeformed skin (< 0: pressed in)
+        # Soft tissue bulges around a pressed face and fills gaps up to `conformity`× the
+        # indentation (ours); a face lifted off the skin couples nowhere.
+        reach = c.coupling_gap + c.conformity * indent
+        coupled = (skin > 0) & (gap <= reach) & (beam[2] < -0.2)
+
+        # Lookup points: s below the face along the beam; near the face the tissue is
+        # squeezed (pressed in) or pulled up (bulge): the skin stays at the face, deep
+        # anatomy keeps its true position.
+        s = self.s[:, None]
+        lookup_s = s + np.clip(gap, -0.05, 0.05)[None, :] * np.exp(-s / c.compression_depth)
+        P = face[None, :, :] + lookup_s[:, :, None] * beam[None, None, :]  # (H, W, 3)
+        labels = self.ct.label_at(P.reshape(-1, 3)).reshape(P.shape[:2])
+
+        # Artery from its analytic centreline: exact lumen, ground-truth mask.
+        x = P[..., 0]
+        cy = np.interp(x, self._art_x, self._art_y, left=np.nan, right=np.nan)
+        cz = np.interp(x, self._art_x, self._art_z, left=np.nan, right=np.nan)
+        r = np.interp(x, self._art_x, self._art_r, left=0.0, right=0.0)
+        dist = np.hypot(P[..., 1] - cy, P[..., 2] - cz)
+        lumen = dist < r
+        wall = (dist >= r) & (dist < r + self.phantom.params.artery_wall)
+        tissue = labels > 0
+        voxel_artery = (labels == LABELS["artery_wall"]) | (labels == LABELS["blood"])
+        labels = np.where(voxel_artery, LABELS["muscle"], labels)
+        labels = np.where(tissue & wall, LABELS["artery_wall"], labels)
+        labels = np.where(tissue & lumen, LABELS["blood"], labels)
+
+        # Along each coupled scanline: stop at the first air below tissue (total reflection).
+        air = labels == 0
+        started = np.cumsum(~air, axis=0) > 0
+        blocked = np.cumsum(air & started, axis=0) > 0
+        # Samples above the first tissue voxel of a coupled line are the gel/skin contact
+        # (the 0.5 mm CT voxel straddles the face): no echo, no reflection there.
+        labels = np.where(~started, LABELS["skin"], labels)
+        Z = TISSUE_Z[labels]
+        Z_prev = np.vstack([Z[:1], Z[:-1]])
+        R_int = ((Z - Z_prev) / (Z + Z_prev + 1e-12)) ** 2
+        R_int[0] = 0.0
+        trans = np.cumprod(1.0 - np.clip(R_int, 0, 0.999), axis=0)
+        att_db = 2 * (c.frequency / 1e6) * np.cumsum(TISSUE_ALPHA[labels], axis=0) * (self.dz * 100)
+        loss = trans * 10 ** (-att_db / 20)
+
+        ix = np.floor(P[..., 0] / 1e-4).astype(np.int64)
+        iy = np.floor(P[..., 1] / 1e-4).astype(np.int64)
+        iz = np.floor(P[..., 2] / 1e-4).astype(np.int64)
+        # Complex scatterers (baseband I/Q: amplitude and phase per tissue voxel).
+        scat_re = _hash_normal(ix, iy, iz, c.seed)
+        scat_im = _hash_normal(ix, iy, iz, c.seed + 7919)
+        echo = np.where(started, TISSUE_ECHO[labels], 0.0) * 0.2
+        spec = np.sqrt(R_int) * 3.0
+        gain = loss * (~blocked)
+        src_re = (echo * scat_re + spec) * gain
+        src_im = (echo * scat_im) * gain
+        # Face–air reverberation of uncoupled scanlines: decaying bright bands under the face.
+        n_rev = int(round(0.0025 / self.dz))
+        band = np.zeros(c.height)
+        period = max(2, int(round(0.0006 / self.dz)))
+        band[:n_rev:period] = 1.2 * np.exp(-np.arange(0, n_rev, period) * self.dz / 0.001)
+        src_re[:, ~coupled] = band[:, None]
+        src_im[:, ~coupled] = 0.0
+
+        def psf(a: np.ndarray) -> np.ndarray:
+            return convolve1d(convolve1d(a, self._psf_axial, axis=0, mode="constant"), self._psf_lateral, axis=1,
+                              mode="constant")
+
+        envelope = np.hypot(psf(src_re), psf(src_im))
+        tgc_db = 2 * SOFT_TISSUE_ALPHA * (c.frequency / 1e6) * (self.s * 100)
+        envelope *= (10 ** (tgc_db / 20))[:, None]
+        db = 20 * np.log10(envelope + 1e-12)
+        image = np.clip(255 * (db + c.dynamic_range) / c.dynamic_range, 0, 255).astype(np.uint8)
+        mask = lumen & tissue & coupled[None, :] & ~blocked
+        self._last = BModeFrame(float(data.time), image, mask, coupled)
+        return self._last
+
+    def read(self, data: mujoco.MjData) -> tuple[BModeFrame, bool]:
+        """(frame, is_new): a new frame when one is due at `fps`, else the last one."""
+        if self._last is None or data.time - self._last.time >= 1.0 / self.config.fps - 1e-9:
+            return self.render(data), True
+        return self._last, False
