@@ -57,6 +57,40 @@ def main() -> None:
     cam.distance, cam.azimuth, cam.elevation = 0.28, 120, -20
     r2.update_scene(d, camera=cam, scene_option=opt)
     cv2.imwrite(str(args.out / "probe_on_skin.png"), r2.render()[:, :, ::-1])
+    # Sensors: Kinect RGB and noisy depth, B-mode pressed straight and tilted, confidence.
+    from russ_sim.sensors import RGBDCamera, UltrasoundProbe, confidence_map, correction_angle
+
+    cam = RGBDCamera(m)
+    frame = cam.capture(d, np.random.default_rng(0))
+    cam.close()
+    dvis = (255 * np.clip((1.6 - frame.depth) / 1.1, 0, 1)).astype(np.uint8)
+    dvis[frame.depth == 0] = 0
+    cv2.imwrite(str(args.out / "sensor_depth_noisy.png"), cv2.applyColorMap(dvis, cv2.COLORMAP_TURBO))
+    panels = []
+    for tilt in (0.0, 20.0):
+        m2 = build_model()
+        d2 = mujoco.MjData(m2)
+        reset_to_home(m2, d2)
+        loop2 = ControlLoop(m2, d2)
+        ph = ArmPhantom()
+        c = ph.artery_centerline(np.array([-0.12]))[0]
+        q = probe_down_quat(R)
+        qx = np.array([np.cos(np.radians(tilt) / 2), np.sin(np.radians(tilt) / 2), 0, 0])
+        qt = np.empty(4)
+        mujoco.mju_mulQuat(qt, q, qx)
+        _approach(loop2, _skin_point(ph, R, p, -0.12, c[1]), qt, 5.0)
+        bm = UltrasoundProbe(m2).render(d2)
+        conf = confidence_map(bm.image, method="exact")
+        ang = correction_angle(conf)
+        cvis = (255 * conf).astype(np.uint8)
+        cvis = cv2.cvtColor(cvis, cv2.COLOR_GRAY2BGR)
+        h, w = conf.shape
+        if ang.valid:
+            cv2.line(cvis, (w // 2, 0), (int(ang.barycenter[1]), int(ang.barycenter[0])), (0, 0, 255), 2)
+        cv2.putText(cvis, f"theta_c = {np.degrees(ang.theta):+.1f} deg", (8, h - 12), cv2.FONT_HERSHEY_SIMPLEX, 0.5,
+                    (0, 0, 255), 1)
+        panels.append(np.hstack([cv2.cvtColor(bm.image, cv2.COLOR_GRAY2BGR), cvis]))
+    cv2.imwrite(str(args.out / "bmode_confidence.png"), np.vstack(panels))
     for f in sorted(args.out.glob("*.png")):
         print(f)
 
