@@ -102,16 +102,34 @@ def test_tilt_darkens_the_lifted_side_and_theta_turns_back(tilt):
     _press(m, d, tilt_deg=tilt)
     f = UltrasoundProbe(m).render(d)
     W = f.image.shape[1]
+    shadow = ~f.coupled
     # R_x(+tilt) lifts the −y_p edge, which is the image's right side (Eq. 2).
     lifted = slice(W // 2, W) if tilt > 0 else slice(0, W // 2)
     pressed_side = slice(0, W // 2) if tilt > 0 else slice(W // 2, W)
     assert f.coupled[pressed_side].all()
     assert (~f.coupled[lifted]).mean() > 0.1  # a lateral shadow on the lifted side only
-    shadow = ~f.coupled
     # (the lateral beam width bleeds the coupled neighbours into the first shadow lines)
     assert f.image[40:, shadow].mean() < 0.15 * f.image[40:200, f.coupled].mean()
-    ang = correction_angle(confidence_map(f.image, method="exact"))
+    exact = confidence_map(f.image, method="exact")
+    ang = correction_angle(exact)
     assert np.sign(ang.theta) == -np.sign(tilt)
+    # On this twin frame the confidence is low under the shadow.
+    assert exact[100:300, shadow].mean() < 0.5 * exact[100:300, f.coupled].mean()
+
+
+@pytest.mark.slow
+@pytest.mark.xfail(strict=True, reason="known gap (sensor issue open): on twin frames with hard contact "
+                   "shadows the fast CG stalls (mean error 0.05-0.08 vs exact); fine on speckle-only frames")
+def test_fast_confidence_matches_exact_on_a_twin_shadow_frame():
+    from russ_sim.scene import build_model, reset_to_home
+
+    m = build_model()
+    d = mujoco.MjData(m)
+    reset_to_home(m, d)
+    _press(m, d, tilt_deg=20.0)
+    image = UltrasoundProbe(m).render(d).image
+    diff = np.abs(confidence_map(image, method="fast") - confidence_map(image, method="exact"))
+    assert diff.mean() < 0.01 and diff.max() < 0.05, (diff.mean(), diff.max())
 
 
 def test_probe_far_from_skin_gives_a_black_image(scene):

@@ -18,7 +18,9 @@ Two solvers of the SAME linear system:
     (the vertical chains carry the strong couplings; horizontal and diagonal edges carry
     the γ penalty), compiled with numba, stopped at a relative residual of `tol`. Its
     error against "exact" is measured in tests/test_confidence.py and
-    scripts/bench_sensors.py. Solving a downsampled image instead is not a valid shortcut
+    scripts/bench_sensors.py: < 0.003 on speckle frames, but 0.05–0.08 mean on twin frames
+    with hard contact shadows, where the system is nearly singular (known gap; use
+    "exact" there). Solving a downsampled image instead is not a valid shortcut
     (mean error 0.17–0.24, FACTS.md §9): the full-resolution system is solved.
 """
 
