@@ -33,8 +33,8 @@
         <geom class="probe_visual" type="cylinder" size="0.006 0.015" pos="0 0 -0.012" material="holder"/>
         <geom name="probe_housing_collision" type="box" size="0.009 0.023 0.038" pos="0 0 0.038" group="3"
               contype="1" conaffinity="1"/>
-        <!-- Element face: capsule along the aperture; its lowest line is the face (z = 0.085). -->
-        <geom name="probe_face" type="capsule" size="0.005 0.01875" pos="0 0 0.080" quat="1 1 0 0"
+        <!-- Element face: capsule along the aperture (r 3 mm: a 6 mm elevation lens); its lowest line is the face (z = 0.085). -->
+        <geom name="probe_face" type="capsule" size="0.003 0.01875" pos="0 0 0.082" quat="1 1 0 0"
               material="probe_lens" group="2" contype="1" conaffinity="3" condim="3" friction="0.3 0.005 0.0001"/>
         <site name="probe" pos="0 0 0.085" size="0.003" rgba="0 0.6 1 1" group="4"/>
       </body>
