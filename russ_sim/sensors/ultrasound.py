@@ -33,10 +33,10 @@ from typing import NamedTuple
 import mujoco
 import numpy as np
 from scipy.interpolate import RegularGridInterpolator
-from scipy.ndimage import convolve1d
 
-from russ_sim.phantom import LABELS, ArmPhantom
+from russ_sim.phantom import ArmPhantom
 from russ_sim.phantom.files import LabelVolume, load_ct
+from russ_sim.sensors._bmode_kernel import psf_log_image, scanline_sources, scatter_tables
 
 # Per label: impedance Z (MRayl), attenuation α (dB/cm/MHz), echogenicity (relative).
 #                         air   skin  fat   muscle bone  wall  blood  board
@@ -93,18 +93,6 @@ def _skin_height_grid(step: float = 0.0005) -> RegularGridInterpolator:
     return RegularGridInterpolator((xs, ys), ph.top_height(xs, ys), bounds_error=False, fill_value=0.0)
 
 
-def _hash_normal(ix: np.ndarray, iy: np.ndarray, iz: np.ndarray, seed: int) -> np.ndarray:
-    """A standard normal value per integer voxel, a pure function of (ix, iy, iz, seed)."""
-    h = (ix.astype(np.uint64) * np.uint64(0x9E3779B97F4A7C15)) ^ (iy.astype(np.uint64) * np.uint64(0xC2B2AE3D27D4EB4F))
-    h ^= iz.astype(np.uint64) * np.uint64(0x165667B19E3779F9) + np.uint64(seed * 0x27D4EB2F165667C5 & 0xFFFFFFFFFFFFFFFF)
-    h ^= h >> np.uint64(31)
-    h *= np.uint64(0xBF58476D1CE4E5B9)
-    h ^= h >> np.uint64(27)
-    u1 = ((h >> np.uint64(11)) & np.uint64((1 << 26) - 1)).astype(np.float64) / float(1 << 26)
-    u2 = (h & np.uint64((1 << 11) - 1)).astype(np.float64) / float(1 << 11)
-    return np.sqrt(-2.0 * np.log(u1 + 1e-12)) * np.cos(2 * np.pi * u2)
-
-
 class UltrasoundProbe:
     """Renders B-mode frames of the phantom from the probe pose in a MuJoCo state."""
 
@@ -129,6 +117,17 @@ class UltrasoundProbe:
         self._art_x, self._art_y, self._art_z = stations, centre[:, 1], centre[:, 2]
         self._art_r = self.phantom.artery_radius(stations)
         self._psf_axial, self._psf_lateral = self._psf()
+        self._compression = np.exp(-self.s / config.compression_depth)
+        # Two-way attenuation over one pixel of depth, per tissue: 2·α·f·dz (dB).
+        self._step_gain = 10 ** (-2 * TISSUE_ALPHA * (config.frequency / 1e6) * (self.dz * 100) / 20)
+        self._scatter = scatter_tables()
+        tgc_db = 2 * SOFT_TISSUE_ALPHA * (config.frequency / 1e6) * (self.s * 100)
+        self._tgc = (10 ** (tgc_db / 20)).astype(np.float32)
+        # Face–air reverberation of an uncoupled scanline: decaying bright bands under the face.
+        self._reverb = np.zeros(config.height)
+        n_rev = int(round(0.0025 / self.dz))
+        period = max(2, int(round(0.0006 / self.dz)))
+        self._reverb[:n_rev:period] = 1.2 * np.exp(-np.arange(0, n_rev, period) * self.dz / 0.001)
         self._last: BModeFrame | None = None
 
     def _psf(self):
@@ -138,12 +137,13 @@ class UltrasoundProbe:
         sig_y = c.lateral_resolution / 2.355
         # Baseband (I/Q) PSF: the 7.6 MHz carrier is demodulated away (at 0.1 mm/px it would
         # alias: its round-trip period is 0.1 mm); the scatterers carry the phase instead.
-        z = np.arange(-int(3 * sig_z / dz) - 1, int(3 * sig_z / dz) + 2) * dz
+        # Truncated at ±2.5σ (the tails hold < 1.3 % of the weight).
+        z = np.arange(-int(np.ceil(2.5 * sig_z / dz)), int(np.ceil(2.5 * sig_z / dz)) + 1) * dz
         env = np.exp(-0.5 * (z / sig_z) ** 2)
         dy = c.aperture / c.width
-        y = np.arange(-int(3 * sig_y / dy) - 1, int(3 * sig_y / dy) + 2) * dy
+        y = np.arange(-int(np.ceil(2.5 * sig_y / dy)), int(np.ceil(2.5 * sig_y / dy)) + 1) * dy
         lat = np.exp(-0.5 * (y / sig_y) ** 2)
-        return env, lat / lat.sum()
+        return env.astype(np.float32), (lat / lat.sum()).astype(np.float32)
 
     def plane_points(self, data: mujoco.MjData) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """Phantom-frame origin of each scanline's face point, the beam and lateral axes."""
@@ -171,70 +171,20 @@ class UltrasoundProbe:
 
         # Lookup points: s below the face along the beam; near the face the tissue is
         # squeezed (pressed in) or pulled up (bulge): the skin stays at the face, deep
-        # anatomy keeps its true position.
-        s = self.s[:, None]
-        lookup_s = s + np.clip(gap, -0.05, 0.05)[None, :] * np.exp(-s / c.compression_depth)
-        P = face[None, :, :] + lookup_s[:, :, None] * beam[None, None, :]  # (H, W, 3)
-        labels = self.ct.label_at(P.reshape(-1, 3)).reshape(P.shape[:2])
-
-        # Artery from its analytic centreline: exact lumen, ground-truth mask.
-        x = P[..., 0]
-        cy = np.interp(x, self._art_x, self._art_y, left=np.nan, right=np.nan)
-        cz = np.interp(x, self._art_x, self._art_z, left=np.nan, right=np.nan)
-        r = np.interp(x, self._art_x, self._art_r, left=0.0, right=0.0)
-        dist = np.hypot(P[..., 1] - cy, P[..., 2] - cz)
-        lumen = dist < r
-        wall = (dist >= r) & (dist < r + self.phantom.params.artery_wall)
-        tissue = labels > 0
-        voxel_artery = (labels == LABELS["artery_wall"]) | (labels == LABELS["blood"])
-        labels = np.where(voxel_artery, LABELS["muscle"], labels)
-        labels = np.where(tissue & wall, LABELS["artery_wall"], labels)
-        labels = np.where(tissue & lumen, LABELS["blood"], labels)
-
-        # Along each coupled scanline: stop at the first air below tissue (total reflection).
-        air = labels == 0
-        started = np.cumsum(~air, axis=0) > 0
-        blocked = np.cumsum(air & started, axis=0) > 0
-        # Samples above the first tissue voxel of a coupled line are the gel/skin contact
-        # (the 0.5 mm CT voxel straddles the face): no echo, no reflection there.
-        labels = np.where(~started, LABELS["skin"], labels)
-        Z = TISSUE_Z[labels]
-        Z_prev = np.vstack([Z[:1], Z[:-1]])
-        R_int = ((Z - Z_prev) / (Z + Z_prev + 1e-12)) ** 2
-        R_int[0] = 0.0
-        trans = np.cumprod(1.0 - np.clip(R_int, 0, 0.999), axis=0)
-        att_db = 2 * (c.frequency / 1e6) * np.cumsum(TISSUE_ALPHA[labels], axis=0) * (self.dz * 100)
-        loss = trans * 10 ** (-att_db / 20)
-
-        ix = np.floor(P[..., 0] / 1e-4).astype(np.int64)
-        iy = np.floor(P[..., 1] / 1e-4).astype(np.int64)
-        iz = np.floor(P[..., 2] / 1e-4).astype(np.int64)
-        # Complex scatterers (baseband I/Q: amplitude and phase per tissue voxel).
-        scat_re = _hash_normal(ix, iy, iz, c.seed)
-        scat_im = _hash_normal(ix, iy, iz, c.seed + 7919)
-        echo = np.where(started, TISSUE_ECHO[labels], 0.0) * 0.2
-        spec = np.sqrt(R_int) * 3.0
-        gain = loss * (~blocked)
-        src_re = (echo * scat_re + spec) * gain
-        src_im = (echo * scat_im) * gain
-        # Face–air reverberation of uncoupled scanlines: decaying bright bands under the face.
-        n_rev = int(round(0.0025 / self.dz))
-        band = np.zeros(c.height)
-        period = max(2, int(round(0.0006 / self.dz)))
-        band[:n_rev:period] = 1.2 * np.exp(-np.arange(0, n_rev, period) * self.dz / 0.001)
-        src_re[:, ~coupled] = band[:, None]
-        src_im[:, ~coupled] = 0.0
-
-        def psf(a: np.ndarray) -> np.ndarray:
-            return convolve1d(convolve1d(a, self._psf_axial, axis=0, mode="constant"), self._psf_lateral, axis=1,
-                              mode="constant")
-
-        envelope = np.hypot(psf(src_re), psf(src_im))
-        tgc_db = 2 * SOFT_TISSUE_ALPHA * (c.frequency / 1e6) * (self.s * 100)
-        envelope *= (10 ** (tgc_db / 20))[:, None]
-        db = 20 * np.log10(envelope + 1e-12)
-        image = np.clip(255 * (db + c.dynamic_range) / c.dynamic_range, 0, 255).astype(np.uint8)
-        mask = lumen & tissue & coupled[None, :] & ~blocked
+        # anatomy keeps its true position (lookup depth s + gap·exp(−s/λ)).
+        H, W = c.height, c.width
+        src_re = np.empty((H, W), dtype=np.float32)  # float32: twice the SIMD width in the PSF pass
+        src_im = np.empty((H, W), dtype=np.float32)
+        mask = np.empty((H, W), dtype=np.bool_)
+        scanline_sources(
+            face, beam, np.clip(gap, -0.05, 0.05), coupled, self.s, self._compression,
+            self.ct.labels, self.ct.origin, self.ct.spacing,
+            float(self._art_x[0]), float(self._art_x[1] - self._art_x[0]), self._art_y, self._art_z, self._art_r,
+            self.phantom.params.artery_wall, TISSUE_Z, self._step_gain, TISSUE_ECHO,
+            c.seed, 0.2, 3.0, self._reverb, *self._scatter, src_re, src_im, mask,
+        )
+        image = np.empty((H, W), dtype=np.uint8)
+        psf_log_image(src_re, src_im, self._psf_axial, self._psf_lateral, self._tgc, c.dynamic_range, image)
         self._last = BModeFrame(float(data.time), image, mask, coupled)
         return self._last
 
