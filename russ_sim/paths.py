@@ -9,15 +9,12 @@ _PKG = Path(__file__).resolve().parent
 
 
 def _root() -> Path:
-    """Repository (or installed data) root holding assets/ and envs/."""
+    """Checkout root holding assets/ and envs/ (the package is installed editable, as the
+    set-up scripts do); RUSS_SIM_ROOT overrides it. Missing files fail in `require`."""
     env = os.environ.get("RUSS_SIM_ROOT")
     if env:
         return Path(env)
-    # Editable install / checkout: the package sits next to assets/.
-    if (_PKG.parent / "assets").is_dir():
-        return _PKG.parent
-    # Wheel install: assets/ and envs/ are shipped inside the package as data.
-    return _PKG / "_data"
+    return _PKG.parent
 
 
 ROOT = _root()

@@ -1,6 +1,8 @@
 """Synthetic B-mode: the lumen where the ground truth says, Rayleigh speckle, determinism,
 contact shadows from tilting, and bad input."""
 
+import warnings
+
 import mujoco
 import numpy as np
 import pytest
@@ -118,8 +120,6 @@ def test_tilt_darkens_the_lifted_side_and_theta_turns_back(tilt):
 
 
 @pytest.mark.slow
-@pytest.mark.xfail(strict=True, reason="known gap (sensor issue open): on twin frames with hard contact "
-                   "shadows the fast CG stalls (mean error 0.05-0.08 vs exact); fine on speckle-only frames")
 def test_fast_confidence_matches_exact_on_a_twin_shadow_frame():
     from russ_sim.scene import build_model, reset_to_home
 
@@ -128,7 +128,10 @@ def test_fast_confidence_matches_exact_on_a_twin_shadow_frame():
     reset_to_home(m, d)
     _press(m, d, tilt_deg=20.0)
     image = UltrasoundProbe(m).render(d).image
-    diff = np.abs(confidence_map(image, method="fast") - confidence_map(image, method="exact"))
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")  # the fast path itself must converge, no exact fallback
+        fast = confidence_map(image, method="fast")
+    diff = np.abs(fast - confidence_map(image, method="exact"))
     assert diff.mean() < 0.01 and diff.max() < 0.05, (diff.mean(), diff.max())
 
 

@@ -18,14 +18,16 @@ Two solvers of the SAME linear system:
     (the vertical chains carry the strong couplings; horizontal and diagonal edges carry
     the γ penalty), compiled with numba, stopped at a relative residual of `tol`. Its
     error against "exact" is measured in tests/test_confidence.py and
-    scripts/bench_sensors.py: < 0.003 on speckle frames, but 0.05–0.08 mean on twin frames
-    with hard contact shadows, where the system is nearly singular (known gap; use
-    "exact" there). Solving a downsampled image instead is not a valid shortcut
+    scripts/bench_sensors.py. At the default tol = 1e-6 it is accurate (mean < 0.001) on
+    speckle frames and on twin frames with hard contact shadows, but not yet fast: it
+    needs ~500–1100 iterations (0.7–3 s) from scratch, fewer warm-started — a multigrid
+    preconditioner is the missing piece. Solving a downsampled image instead is not a valid shortcut
     (mean error 0.17–0.24, FACTS.md §9): the full-resolution system is solved.
 """
 
 from __future__ import annotations
 
+import warnings
 from typing import NamedTuple
 
 import numpy as np
@@ -34,6 +36,7 @@ from numba import njit
 from scipy.sparse.linalg import spsolve
 
 EPSILON = 1e-5  # added to every weight (reference code: 10e-6)
+MAX_ITERATIONS = 4000
 METHODS = ("fast", "exact")
 
 
@@ -82,14 +85,17 @@ def confidence_map(
     beta: float = 90.0,
     gamma: float = 0.05,
     method: str = "fast",
-    tol: float = 1e-5,
+    tol: float = 1e-6,
     initial: np.ndarray | None = None,
 ) -> np.ndarray:
     """Confidence in [0, 1] per pixel, same shape as `image` (rows = depth).
 
     method: "fast" (preconditioned CG, default) or "exact" (direct sparse solve).
-    tol: relative residual at which "fast" stops. initial: a previous map of the same
-    shape to start "fast" from (consecutive frames of a sweep are similar).
+    tol: relative residual at which "fast" stops (1e-6 keeps the error < 0.01 even under
+    hard contact shadows, where the near-disconnected shadow region makes the residual
+    understate the error; 1e-5 does not). initial: a previous map of the same shape to
+    start "fast" from (consecutive frames of a sweep are similar). If "fast" has not
+    converged after `MAX_ITERATIONS`, the exact solve is used and a RuntimeWarning says so.
     """
     if method not in METHODS:
         raise ValueError(f"method must be one of {METHODS}, got {method!r}")
@@ -163,11 +169,15 @@ def _solve_fast(w: EdgeWeights, H: int, W: int, tol: float, x0: np.ndarray | Non
     deg = _degree(w, H, W)[1:-1]
     b = _rhs(w, H, W)
     x = np.zeros((H - 2, W)) if x0 is None else x0.copy()
-    _pcg_column_lines(
+    iterations = _pcg_column_lines(
         np.ascontiguousarray(w.vertical), np.ascontiguousarray(w.horizontal),
         np.ascontiguousarray(w.diag_down_right), np.ascontiguousarray(w.diag_down_left),
-        deg, b, x, tol, 500,
+        deg, b, x, tol, MAX_ITERATIONS,
     )
+    if iterations >= MAX_ITERATIONS:
+        warnings.warn(f"confidence_map: fast solver did not reach tol={tol} in {MAX_ITERATIONS} iterations; "
+                      "used the exact solve", RuntimeWarning, stacklevel=3)
+        return _solve_exact(w, H, W)
     return x
 
 
