@@ -17,7 +17,87 @@ from numba import njit
 N_PARAMS = 15
 SHOULDER = np.array([0.0, 0.0, 0.36])  # joint-2 axis in the base frame: reach is measured from it
 # Indices of the `flags` output of `impedance_kernel`.
-F_CLIPPED_TARGET, F_NEAR_LIMIT, F_TOO_FAST = range(3)
+F_CLIPPED_TARGET, F_NEAR_LIMIT, F_TOO_FAST, F_CLIPPED_TORQUE = range(4)
+
+
+@njit(cache=True, inline="always")
+def _mm(A: np.ndarray, B: np.ndarray) -> np.ndarray:
+    """A @ B by explicit loops: for 6×7-sized operands cheaper than a BLAS call."""
+    n, k = A.shape
+    m = B.shape[1]
+    C = np.zeros((n, m))
+    for i in range(n):
+        for p in range(k):
+            a = A[i, p]
+            for j in range(m):
+                C[i, j] += a * B[p, j]
+    return C
+
+
+@njit(cache=True, inline="always")
+def _mv(A: np.ndarray, x: np.ndarray) -> np.ndarray:
+    n, k = A.shape
+    y = np.zeros(n)
+    for i in range(n):
+        s = 0.0
+        for p in range(k):
+            s += A[i, p] * x[p]
+        y[i] = s
+    return y
+
+
+@njit(cache=True)
+def _spd_inverse(A: np.ndarray) -> np.ndarray:
+    """Inverse of a small symmetric positive-definite matrix by Cholesky (no LAPACK call)."""
+    n = A.shape[0]
+    L = np.zeros((n, n))
+    for i in range(n):
+        for j in range(i + 1):
+            s = A[i, j]
+            for k in range(j):
+                s -= L[i, k] * L[j, k]
+            if i == j:
+                L[i, i] = np.sqrt(max(s, 1e-18))
+            else:
+                L[i, j] = s / L[j, j]
+    Linv = np.zeros((n, n))
+    for i in range(n):
+        Linv[i, i] = 1.0 / L[i, i]
+        for j in range(i):
+            s = 0.0
+            for k in range(j, i):
+                s -= L[i, k] * Linv[k, j]
+            Linv[i, j] = s / L[i, i]
+    out = np.zeros((n, n))
+    for i in range(n):
+        for j in range(i + 1):
+            s = 0.0
+            for k in range(i, n):
+                s += Linv[k, i] * Linv[k, j]
+            out[i, j] = s
+            out[j, i] = s
+    return out
+
+
+@njit(cache=True)
+def target_check(pos: np.ndarray, quat: np.ndarray, vel: np.ndarray, force: float) -> tuple[int, float]:
+    """(code, |quat|): 0 valid, 1 position, 2 quaternion, 3 zero quaternion, 4 force, 5 velocity."""
+    for i in range(pos.shape[0]):
+        if not np.isfinite(pos[i]):
+            return 1, 0.0
+    n2 = 0.0
+    for i in range(quat.shape[0]):
+        if not np.isfinite(quat[i]):
+            return 2, 0.0
+        n2 += quat[i] * quat[i]
+    if n2 < 1e-12:
+        return 3, 0.0
+    if not np.isfinite(force) or force < 0.0:
+        return 4, 0.0
+    for i in range(vel.shape[0]):
+        if not np.isfinite(vel[i]):
+            return 5, 0.0
+    return 0, np.sqrt(n2)
 
 
 @njit(cache=True)
@@ -77,12 +157,15 @@ def impedance_kernel(
     q_low: np.ndarray,
     q_high: np.ndarray,
     v_limit: np.ndarray,
+    torque_low: np.ndarray,
+    torque_high: np.ndarray,
     params: np.ndarray,
-    tau: np.ndarray,  # out (7,)
+    tau: np.ndarray,  # out (7,) before the torque limits
+    tau_clipped: np.ndarray,  # out (7,) within the torque limits
     K_q: np.ndarray,  # out (7, 7)
     D_q: np.ndarray,  # out (7, 7)
     err: np.ndarray,  # out (6,) pose error after clipping [x_d − x; rotvec(R_d Rᵀ)]
-    flags: np.ndarray,  # out (3,) bool: clipped target, near a joint limit, braking a fast joint
+    flags: np.ndarray,  # out (4,) bool: clipped target, near a joint limit, braking a fast joint, clipped torque
     q: np.ndarray,  # out (7,) joint positions used
     qd: np.ndarray,  # out (7,) joint velocities used
     hold_c: np.ndarray,  # out (7,) c = τ + K_q q + D_q q̇, so that the hold is τ(q, q̇) = c − K_q q − D_q q̇
@@ -123,7 +206,7 @@ def impedance_kernel(
         err[3:] *= params[P_MAX_ROT_ERR] / n_r
         flags[F_CLIPPED_TARGET] = True
 
-    Lambda = np.linalg.inv(J @ Minv_JT + 1e-6 * np.eye(6))
+    Lambda = _spd_inverse(_mm(J, Minv_JT) + 1e-6 * np.eye(6))
     k_lin = np.array([params[P_K_TRANS], params[P_K_TRANS], params[P_K_AXIAL]])
     k_lin_damp = k_lin.copy()
     if in_contact:
@@ -150,18 +233,19 @@ def impedance_kernel(
                 D_w[a, b] += d_lin * uu
                 D_w[3 + a, 3 + b] += d_rot * uu
         K_w[3 + i, 3 + i] = k_rot
-    wrench = K_w @ err + D_w @ (v_d - J @ qd)
+    wrench = _mv(K_w, err) + _mv(D_w, v_d - _mv(J, qd))
     for a in range(3):
         wrench[a] += f_axial * R[a, 2]
-    tau[:] = J.T @ wrench + bias
+    JT = np.ascontiguousarray(J.T)
+    tau[:] = _mv(JT, wrench) + bias
 
     # Null space: N = I − Jᵀ (Λ J M⁻¹) (dynamically consistent).
-    N = np.eye(7) - J.T @ (Lambda @ Minv_JT.T)
+    N = np.eye(7) - _mm(JT, _mm(Lambda, np.ascontiguousarray(Minv_JT.T)))
     k_null = params[P_K_NULL]
     d_null = params[P_D_NULL]
-    tau += N @ (k_null * (q_null - q) - d_null * qd)
-    K_q[:, :] = J.T @ (K_w @ J) + k_null * N
-    D_q[:, :] = J.T @ (D_w @ J) + d_null * N
+    tau += _mv(N, k_null * (q_null - q) - d_null * qd)
+    K_q[:, :] = _mm(JT, _mm(K_w, J)) + k_null * N
+    D_q[:, :] = _mm(JT, _mm(D_w, J)) + d_null * N
 
     k_lim = params[P_K_LIM]
     margin = params[P_LIM_MARGIN]
@@ -183,7 +267,11 @@ def impedance_kernel(
             brake = M_diag[j] / params[P_BRAKE_TIME]
             tau[j] -= brake * excess
             D_q[j, j] += brake
-    hold_c[:] = tau + K_q @ q + D_q @ qd
+    hold_c[:] = tau + _mv(K_q, q) + _mv(D_q, qd)
+    for j in range(7):
+        tau_clipped[j] = min(max(tau[j], torque_low[j]), torque_high[j])
+        if tau_clipped[j] != tau[j]:
+            flags[F_CLIPPED_TORQUE] = True
 
 
 @njit(cache=True)
@@ -219,7 +307,7 @@ def wrench_kernel(
         for j in range(7):
             s += M_full[d0 + i, d0 + j] * (qd[j] - qd_prev[j]) / dt
         tau_ext[i] = tau_ext_prev[i] + alpha * (s - tau_ext_prev[i])
-    F = np.linalg.solve(J @ J.T, J @ tau_ext)
+    F = _mv(_spd_inverse(_mm(J, np.ascontiguousarray(J.T))), _mv(J, tau_ext))
     for a in range(3):
         f = 0.0
         t = 0.0

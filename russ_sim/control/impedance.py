@@ -29,7 +29,7 @@ import mujoco
 import numpy as np
 
 from russ_sim.control import _kernels as _k
-from russ_sim.control._kernels import impedance_kernel
+from russ_sim.control._kernels import impedance_kernel, target_check
 
 ROBOT_JOINTS = tuple(f"joint{i}" for i in range(1, 8))
 _ZERO6 = np.zeros(6)
@@ -156,23 +156,30 @@ def validate_target(target: Target) -> Target:
     """Finite values, unit quaternion, non-negative force; raise ValueError otherwise."""
     pos = np.asarray(target.position, dtype=float).reshape(-1)
     quat = np.asarray(target.quat, dtype=float).reshape(-1)
-    # A sum is finite only if every term is (NaN and ±inf propagate).
-    if pos.shape != (3,) or not math.isfinite(pos.sum()):
+    vel = None if target.velocity is None else np.asarray(target.velocity, dtype=float).reshape(-1)
+    try:
+        force = float(target.force)
+    except (TypeError, ValueError):
+        raise ValueError(f"target.force must be a number (N), got {target.force!r}") from None
+    if pos.shape != (3,):
         raise ValueError(f"target.position must be 3 finite numbers (m), got {target.position!r}")
-    if quat.shape != (4,) or not math.isfinite(quat.sum()):
+    if quat.shape != (4,):
         raise ValueError(f"target.quat must be 4 finite numbers (wxyz), got {target.quat!r}")
-    norm = math.sqrt(quat @ quat)
-    if norm < 1e-6:
-        raise ValueError("target.quat has zero norm; give a unit quaternion (wxyz)")
-    force = float(target.force)
-    if not math.isfinite(force) or force < 0:
-        raise ValueError(f"target.force must be a finite force >= 0 N, got {target.force!r}")
-    vel = target.velocity
-    if vel is not None:
-        vel = np.asarray(vel, dtype=float).reshape(-1)
-        if vel.shape != (6,) or not math.isfinite(vel.sum()):
-            raise ValueError(f"target.velocity must be 6 finite numbers [v; ω] or None, got {target.velocity!r}")
+    if vel is not None and vel.shape != (6,):
+        raise ValueError(f"target.velocity must be 6 finite numbers [v; ω] or None, got {target.velocity!r}")
+    code, norm = target_check(pos, quat, _ZERO6 if vel is None else vel, force)
+    if code:
+        raise ValueError(_TARGET_ERRORS[code].format(t=target))
     return Target(pos, quat if abs(norm - 1.0) < 1e-12 else quat / norm, force, vel)
+
+
+_TARGET_ERRORS = {
+    1: "target.position must be 3 finite numbers (m), got {t.position!r}",
+    2: "target.quat must be 4 finite numbers (wxyz), got {t.quat!r}",
+    3: "target.quat has zero norm; give a unit quaternion (wxyz)",
+    4: "target.force must be a finite force >= 0 N, got {t.force!r}",
+    5: "target.velocity must be 6 finite numbers [v; ω] or None, got {t.velocity!r}",
+}
 
 
 class Dynamics:
@@ -242,10 +249,11 @@ def _impedance_torques(
     f_axial = target.force + (integral if target.force > 0 else 0.0)
 
     tau = np.empty(7)
+    tau_c = np.empty(7)
     K_q = np.empty((7, 7))
     D_q = np.empty((7, 7))
     err = np.empty(6)
-    flags = np.zeros(3, dtype=np.bool_)
+    flags = np.zeros(4, dtype=np.bool_)
     q = np.empty(7)
     qd = np.empty(7)
     hold_c = np.empty(7)
@@ -254,13 +262,12 @@ def _impedance_torques(
         dyn.jac, dyn.minv_jac, dyn.M, data.qfrc_bias, data.qpos, data.qvel, int(index.dof[0]), int(index.qpos[0]),
         _ZERO6 if target.velocity is None else target.velocity, f_axial, in_contact,
         HOME_QPOS if q_posture is None else q_posture, index.q_low, index.q_high, index.velocity_limit,
-        gains.kernel_params, tau, K_q, D_q, err, flags, q, qd, hold_c,
+        index.torque_low, index.torque_high, gains.kernel_params, tau, tau_c, K_q, D_q, err, flags, q, qd, hold_c,
     )
-    tau_c = np.minimum(np.maximum(tau, index.torque_low), index.torque_high)
     return ControlOutput(
         torque=tau_c,
         state=ControllerState(integral),
-        clipped_torque=bool((tau_c != tau).any()),
+        clipped_torque=bool(flags[_k.F_CLIPPED_TORQUE]),
         clipped_target=bool(flags[_k.F_CLIPPED_TARGET]),
         joint_limit_active=bool(flags[_k.F_NEAR_LIMIT]),
         velocity_limit_active=bool(flags[_k.F_TOO_FAST]),
