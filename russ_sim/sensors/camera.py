@@ -28,11 +28,13 @@ import mujoco
 import numpy as np
 
 from russ_sim.scene.render import RGBDRenderer
+from russ_sim.sensors._camera_kernel import add_rgb_noise, depth_model
 from russ_sim.transforms import make_transform
 
 # Segmentation classes of the ground-truth label image.
 SEG_CLASSES: dict[str, int] = {"background": 0, "arm": 1, "robot": 2, "table": 3, "board": 4}
 ROBOT_BODIES = ("base", "link1", "link2", "link3", "link4", "link5", "link6", "link7", "probe_holder", "us_probe")
+_NO_NOISE = np.zeros((0, 0), dtype=np.float32)
 MAX_SIZE = (2048, 1536)  # the Kinect colour mode this camera models
 _CV_FROM_MJ = np.diag([1.0, -1.0, -1.0])  # OpenCV camera axes from MuJoCo camera axes
 
@@ -171,15 +173,12 @@ class RGBDCamera:
     def sense_depth(self, true_depth: np.ndarray, rng: np.random.Generator) -> np.ndarray:
         """Apply the Kinect-like depth model to an exact depth image (m)."""
         c = self.config
-        z = true_depth
-        if c.depth_noise and c.depth_sigma_1m > 0:
-            z = z + rng.standard_normal(z.shape, dtype=np.float32) * (np.float32(c.depth_sigma_1m) * z * z)
-        if c.depth_quantum > 0:
-            z = np.round(z / c.depth_quantum) * c.depth_quantum
-        valid = self._fov_mask & (true_depth >= c.depth_range[0]) & (true_depth <= c.depth_range[1])
-        if c.edge_threshold > 0:
-            valid &= _local_range(true_depth) <= c.edge_threshold
-        return np.where(valid, z, 0.0).astype(np.float32)
+        noise = (rng.standard_normal(true_depth.shape, dtype=np.float32) if c.depth_noise and c.depth_sigma_1m > 0
+                 else _NO_NOISE)
+        out = np.empty(true_depth.shape, dtype=np.float32)
+        depth_model(np.ascontiguousarray(true_depth, dtype=np.float32), self._fov_mask, noise, c.depth_sigma_1m,
+                    c.depth_quantum, c.depth_range[0], c.depth_range[1], c.edge_threshold, out)
+        return out
 
     def capture(self, data: mujoco.MjData, rng: np.random.Generator, segmentation: bool = False) -> RGBDFrame:
         """Render a frame of the current state with sensor noise from `rng`."""
@@ -188,8 +187,9 @@ class RGBDCamera:
             # Uniform integer noise with the configured standard deviation (a Gaussian
             # draw of 0.6 M values costs 6 ms; sensor noise this small is not told apart).
             a = int(round(self.config.rgb_noise * np.sqrt(3.0)))
-            noise = rng.integers(-a, a + 1, size=rgb.shape, dtype=np.int16)
-            rgb = np.clip(rgb.astype(np.int16) + noise, 0, 255).astype(np.uint8)
+            noisy = np.empty_like(rgb)
+            add_rgb_noise(rgb, rng.integers(-a, a + 1, size=rgb.shape, dtype=np.int16), noisy)
+            rgb = noisy
         depth = self.sense_depth(true_depth, rng)
         seg = self.render_segmentation(data) if segmentation else None
         self._last = RGBDFrame(float(data.time), rgb, depth, seg, self.K)
@@ -201,15 +201,3 @@ class RGBDCamera:
         if self._last is None or data.time - self._last.time >= period - 1e-9:
             return self.capture(data, rng, segmentation), True
         return self._last, False
-
-
-def _local_range(depth: np.ndarray) -> np.ndarray:
-    """Largest depth jump from each pixel to its 4 neighbours (a cheap 3×3 edge test)."""
-    out = np.zeros_like(depth)
-    dv = np.abs(np.diff(depth, axis=0))
-    du = np.abs(np.diff(depth, axis=1))
-    np.maximum(out[1:], dv, out=out[1:])
-    np.maximum(out[:-1], dv, out=out[:-1])
-    np.maximum(out[:, 1:], du, out=out[:, 1:])
-    np.maximum(out[:, :-1], du, out=out[:, :-1])
-    return out
