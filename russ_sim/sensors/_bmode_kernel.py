@@ -52,6 +52,8 @@ def scanline_sources(
     W = face.shape[0]
     nx, ny, nz = ct.shape
     n_art = art_y.shape[0]
+    inv_spacing = 1.0 / ct_spacing
+    inv_art_dx = 1.0 / art_dx
     for u in range(W):
         if not coupled[u]:
             for v in range(H):
@@ -68,16 +70,16 @@ def scanline_sources(
             px = face[u, 0] + ls * beam[0]
             py = face[u, 1] + ls * beam[1]
             pz = face[u, 2] + ls * beam[2]
-            i = int(np.rint((px - ct_origin[0]) / ct_spacing))
-            j = int(np.rint((py - ct_origin[1]) / ct_spacing))
-            k = int(np.rint((pz - ct_origin[2]) / ct_spacing))
+            i = int(np.floor((px - ct_origin[0]) * inv_spacing + 0.5))
+            j = int(np.floor((py - ct_origin[1]) * inv_spacing + 0.5))
+            k = int(np.floor((pz - ct_origin[2]) * inv_spacing + 0.5))
             lab = 0
             if 0 <= i < nx and 0 <= j < ny and 0 <= k < nz:
                 lab = ct[i, j, k]
             if lab == _WALL or lab == _BLOOD:
                 lab = _MUSCLE  # the voxelised vessel is replaced by the analytic one
             lumen = False
-            t = (px - art_x0) / art_dx
+            t = (px - art_x0) * inv_art_dx
             if lab != _AIR and 0.0 <= t <= n_art - 1:
                 a = int(t)
                 if a >= n_art - 1:
@@ -86,11 +88,11 @@ def scanline_sources(
                 cy = art_y[a] + f * (art_y[a + 1] - art_y[a])
                 cz = art_z[a] + f * (art_z[a + 1] - art_z[a])
                 r = art_r[a] + f * (art_r[a + 1] - art_r[a])
-                dist = np.sqrt((py - cy) ** 2 + (pz - cz) ** 2)
-                if dist < r:
+                d2 = (py - cy) * (py - cy) + (pz - cz) * (pz - cz)
+                if d2 < r * r:
                     lab = _BLOOD
                     lumen = True
-                elif dist < r + art_wall:
+                elif d2 < (r + art_wall) * (r + art_wall):
                     lab = _WALL
             if lab == _AIR:
                 if started:
@@ -116,47 +118,75 @@ def scanline_sources(
             h = _hash(int(np.floor(px * 1e4)), int(np.floor(py * 1e4)), int(np.floor(pz * 1e4)), seed)
             amp = amp_table[int(h >> np.uint64(64 - 16))]
             ph = int(h & np.uint64((1 << 12) - 1))
-            src_re[v, u] = (echo * amp * cos_table[ph] + np.sqrt(refl) * spec_scale) * gain
+            spec = np.sqrt(refl) * spec_scale if refl > 0.0 else 0.0
+            src_re[v, u] = (echo * amp * cos_table[ph] + spec) * gain
             src_im[v, u] = echo * amp * sin_table[ph] * gain
             mask[v, u] = lumen
 
 
-@njit(cache=True, fastmath=True)
-def psf_log_image(src_re, src_im, psf_axial, psf_lateral, tgc_gain, dynamic_range, out):
-    """Separable baseband PSF, envelope, TGC and log compression to uint8.
+MANTISSA_BITS = 10
 
-    Loops run along image rows (contiguous memory) so the compiler vectorises them."""
+
+def log2_mantissa_table() -> np.ndarray:
+    """log2 of the float32 mantissa on 2^10 levels (max error 0.0014 in log2 ≈ 0.004 dB)."""
+    m = 1.0 + (np.arange(1 << MANTISSA_BITS) + 0.5) / (1 << MANTISSA_BITS)
+    return np.log2(m).astype(np.float32)
+
+
+@njit(cache=True, fastmath=True)
+def psf_power(src_re, src_im, psf_axial, psf_lateral, tgc_gain, tr, ti, power):
+    """power = |PSF ⊛ sources|² × TGC² (separable baseband PSF; row-wise loops vectorise).
+    tr, ti: (H, W) float32 scratch for the axial pass."""
     H, W = src_re.shape
     ka = psf_axial.shape[0] // 2
     kl = psf_lateral.shape[0] // 2
-    tr = np.zeros((H, W), dtype=np.float32)
-    ti = np.zeros((H, W), dtype=np.float32)
     for v in range(H):
+        trv = tr[v]
+        tiv = ti[v]
+        trv[:] = np.float32(0.0)
+        tiv[:] = np.float32(0.0)
         for t in range(-ka, ka + 1):
             vv = v - t
             if 0 <= vv < H:
                 w = psf_axial[t + ka]
+                sr = src_re[vv]
+                si = src_im[vv]
                 for u in range(W):
-                    tr[v, u] += w * src_re[vv, u]
-                    ti[v, u] += w * src_im[vv, u]
+                    trv[u] += w * sr[u]
+                    tiv[u] += w * si[u]
     br = np.empty(W, dtype=np.float32)
     bi = np.empty(W, dtype=np.float32)
-    scale = np.float32(255.0 / dynamic_range)
-    dr = np.float32(dynamic_range)
     for v in range(H):
-        for u in range(W):
-            br[u] = np.float32(0.0)
-            bi[u] = np.float32(0.0)
+        trv = tr[v]
+        tiv = ti[v]
+        br[:] = np.float32(0.0)
+        bi[:] = np.float32(0.0)
         for t in range(-kl, kl + 1):
             w = psf_lateral[t + kl]
             lo = max(0, t)
             hi = min(W, W + t)
             for u in range(lo, hi):
-                br[u] += w * tr[v, u - t]
-                bi[u] += w * ti[v, u - t]
+                br[u] += w * trv[u - t]
+                bi[u] += w * tiv[u - t]
         g2 = tgc_gain[v] * tgc_gain[v]
+        pv = power[v]
         for u in range(W):
-            # 20·log10(env) = 10·log10(env²): no square root needed.
-            db = np.float32(10.0) * np.log10((br[u] * br[u] + bi[u] * bi[u]) * g2 + np.float32(1e-30))
-            val = (db + dr) * scale
+            pv[u] = (br[u] * br[u] + bi[u] * bi[u]) * g2 + np.float32(1e-30)
+
+
+@njit(cache=True)
+def log_compress(power_bits, mantissa_log2, dynamic_range, out):
+    """out = uint8 of 10·log10(power) over `dynamic_range` dB, from the float32 bit pattern:
+    log2 x = exponent + log2(mantissa) (table), which avoids a log call per pixel."""
+    H, W = power_bits.shape
+    db_per_log2 = np.float32(10.0 * np.log10(2.0))
+    scale = np.float32(255.0 / dynamic_range)
+    dr = np.float32(dynamic_range)
+    shift = 23 - MANTISSA_BITS
+    for v in range(H):
+        for u in range(W):
+            b = power_bits[v, u]
+            e = np.float32(((b >> 23) & 0xFF) - 127)
+            l2 = e + mantissa_log2[(b >> shift) & ((1 << MANTISSA_BITS) - 1)]
+            val = (l2 * db_per_log2 + dr) * scale
             out[v, u] = np.uint8(min(max(val, np.float32(0.0)), np.float32(255.0)))

@@ -36,7 +36,13 @@ from scipy.interpolate import RegularGridInterpolator
 
 from russ_sim.phantom import ArmPhantom
 from russ_sim.phantom.files import LabelVolume, load_ct
-from russ_sim.sensors._bmode_kernel import psf_log_image, scanline_sources, scatter_tables
+from russ_sim.sensors._bmode_kernel import (
+    log2_mantissa_table,
+    log_compress,
+    psf_power,
+    scanline_sources,
+    scatter_tables,
+)
 
 # Per label: impedance Z (MRayl), attenuation α (dB/cm/MHz), echogenicity (relative).
 #                         air   skin  fat   muscle bone  wall  blood  board
@@ -121,6 +127,8 @@ class UltrasoundProbe:
         # Two-way attenuation over one pixel of depth, per tissue: 2·α·f·dz (dB).
         self._step_gain = 10 ** (-2 * TISSUE_ALPHA * (config.frequency / 1e6) * (self.dz * 100) / 20)
         self._scatter = scatter_tables()
+        self._log2_table = log2_mantissa_table()
+        self._scratch = tuple(np.empty((config.height, config.width), dtype=np.float32) for _ in range(5))
         tgc_db = 2 * SOFT_TISSUE_ALPHA * (config.frequency / 1e6) * (self.s * 100)
         self._tgc = (10 ** (tgc_db / 20)).astype(np.float32)
         # Face–air reverberation of an uncoupled scanline: decaying bright bands under the face.
@@ -173,8 +181,7 @@ class UltrasoundProbe:
         # squeezed (pressed in) or pulled up (bulge): the skin stays at the face, deep
         # anatomy keeps its true position (lookup depth s + gap·exp(−s/λ)).
         H, W = c.height, c.width
-        src_re = np.empty((H, W), dtype=np.float32)  # float32: twice the SIMD width in the PSF pass
-        src_im = np.empty((H, W), dtype=np.float32)
+        src_re, src_im, power, tr, ti = self._scratch  # reused every frame (float32: twice the SIMD width)
         mask = np.empty((H, W), dtype=np.bool_)
         scanline_sources(
             face, beam, np.clip(gap, -0.05, 0.05), coupled, self.s, self._compression,
@@ -183,8 +190,9 @@ class UltrasoundProbe:
             self.phantom.params.artery_wall, TISSUE_Z, self._step_gain, TISSUE_ECHO,
             c.seed, 0.2, 3.0, self._reverb, *self._scatter, src_re, src_im, mask,
         )
+        psf_power(src_re, src_im, self._psf_axial, self._psf_lateral, self._tgc, tr, ti, power)
         image = np.empty((H, W), dtype=np.uint8)
-        psf_log_image(src_re, src_im, self._psf_axial, self._psf_lateral, self._tgc, c.dynamic_range, image)
+        log_compress(power.view(np.int32), self._log2_table, c.dynamic_range, image)
         self._last = BModeFrame(float(data.time), image, mask, coupled)
         return self._last
 
