@@ -24,7 +24,7 @@ from pathlib import Path
 import mujoco
 import numpy as np
 
-from russ_sim.bench.contact import _approach, _skin_point, phantom_pose, probe_down_quat, slide
+from russ_sim.bench.contact import approach, skin_point, phantom_pose, probe_down_quat, slide
 from russ_sim.control import ControlLoop, Target, impedance_torques, robot_index
 from russ_sim.control.wrench import WrenchEstimatorState, estimate_wrench
 from russ_sim.phantom import ArmPhantom
@@ -57,7 +57,7 @@ def bench_throughput(seconds: float, repeats: int) -> dict:
     quat = probe_down_quat(R_ph)
     reset_to_home(model, data)
     loop = ControlLoop(model, data, control_hz=100)
-    _approach(loop, _skin_point(phantom, R_ph, p_ph, -0.1, 0.0), quat, 5.0)
+    approach(loop, skin_point(phantom, R_ph, p_ph, -0.1, 0.0), quat, 5.0)
     contact_state = np.empty_like(free_state)
     mujoco.mj_getState(model, data, contact_state, mujoco.mjtState.mjSTATE_INTEGRATION)
 
@@ -71,7 +71,7 @@ def bench_throughput(seconds: float, repeats: int) -> dict:
         for k in range(n_ctrl):
             t = k * lp.control_dt
             if contact:
-                targets.append(Target(_skin_point(phantom, R_ph, p_ph, -0.1 + v * t, 0.0), quat, 5.0,
+                targets.append(Target(skin_point(phantom, R_ph, p_ph, -0.1 + v * t, 0.0), quat, 5.0,
                                       np.r_[R_ph @ [v, 0, 0], 0, 0, 0]))
             else:
                 side = 1.0 if int(t / 0.5) % 2 == 0 else -1.0

@@ -59,7 +59,7 @@ def main() -> int:
     cam.close()
 
     # B-mode of the probe pressed on the arm above the artery.
-    from russ_sim.bench.contact import _approach, _skin_point, phantom_pose, probe_down_quat
+    from russ_sim.bench.contact import approach, skin_point, phantom_pose, probe_down_quat
     from russ_sim.control import ControlLoop
     from russ_sim.phantom import ArmPhantom
     from russ_sim.sensors import UltrasoundProbe
@@ -67,7 +67,7 @@ def main() -> int:
     R, p = phantom_pose(model, data)
     ph = ArmPhantom()
     centre = ph.artery_centerline(np.array([-0.12]))[0]
-    _approach(ControlLoop(model, data), _skin_point(ph, R, p, -0.12, centre[1]), probe_down_quat(R), 5.0)
+    approach(ControlLoop(model, data), skin_point(ph, R, p, -0.12, centre[1]), probe_down_quat(R), 5.0)
     probe = UltrasoundProbe(model)
     res["bmode_ms"] = _median_ms(lambda: probe.render(data), args.frames)
 

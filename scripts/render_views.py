@@ -14,7 +14,7 @@ import cv2
 import mujoco
 import numpy as np
 
-from russ_sim.bench.contact import _approach, _skin_point, phantom_pose, probe_down_quat
+from russ_sim.bench.contact import approach, skin_point, phantom_pose, probe_down_quat
 from russ_sim.control import ControlLoop
 from russ_sim.phantom import ArmPhantom
 from russ_sim.scene import build_model, reset_to_home
@@ -31,7 +31,7 @@ def main() -> None:
     reset_to_home(m, d)
     loop = ControlLoop(m, d)
     R, p = phantom_pose(m, d)
-    _approach(loop, _skin_point(ArmPhantom(), R, p, 0.05, 0.0), probe_down_quat(R), 5.0)
+    approach(loop, skin_point(ArmPhantom(), R, p, 0.05, 0.0), probe_down_quat(R), 5.0)
 
     r = make_renderer(m, 384, 512)
     r.update_scene(d, camera="kinect")
@@ -78,7 +78,7 @@ def main() -> None:
         qx = np.array([np.cos(np.radians(tilt) / 2), np.sin(np.radians(tilt) / 2), 0, 0])
         qt = np.empty(4)
         mujoco.mju_mulQuat(qt, q, qx)
-        _approach(loop2, _skin_point(ph, R, p, -0.12, c[1]), qt, 5.0)
+        approach(loop2, skin_point(ph, R, p, -0.12, c[1]), qt, 5.0)
         bm = UltrasoundProbe(m2).render(d2)
         conf = confidence_map(bm.image, method="exact")
         ang = correction_angle(conf)

@@ -7,7 +7,7 @@ import open3d as o3d
 import pytest
 import trimesh
 
-from russ_sim.bench.contact import _approach, _skin_point, phantom_pose, probe_down_quat
+from russ_sim.bench.contact import approach, skin_point, phantom_pose, probe_down_quat
 from russ_sim.control import ControlLoop
 from russ_sim.phantom import ArmPhantom
 from russ_sim.phantom.files import skin_mesh_path
@@ -105,7 +105,7 @@ def test_robot_occludes_the_phantom_in_rgb_and_depth(scene):
     m, d = scene
     loop = ControlLoop(m, d)
     R, p = phantom_pose(m, d)
-    _approach(loop, _skin_point(ArmPhantom(), R, p, 0.05, 0.0), probe_down_quat(R), 5.0)
+    approach(loop, skin_point(ArmPhantom(), R, p, 0.05, 0.0), probe_down_quat(R), 5.0)
     cam = RGBDCamera(m, CameraConfig(depth_noise=False, rgb_noise=0.0))
     with_robot = cam._rgbd.render(d, "kinect")
     opt = mujoco.MjvOption()

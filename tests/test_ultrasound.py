@@ -8,7 +8,7 @@ import numpy as np
 import pytest
 from scipy.ndimage import label, median_filter
 
-from russ_sim.bench.contact import _approach, _skin_point, phantom_pose, probe_down_quat
+from russ_sim.bench.contact import approach, skin_point, phantom_pose, probe_down_quat
 from russ_sim.control import ControlLoop, Target
 from russ_sim.phantom import ArmPhantom
 from russ_sim.sensors.confidence import confidence_map, correction_angle
@@ -29,8 +29,8 @@ def _press(m, d, x=X_STATION, tilt_deg=0.0, force=5.0):
         mujoco.mju_mulQuat(out, q, qx)  # R_p · R_x(tilt)
         q = out
     loop = ControlLoop(m, d)
-    point = _skin_point(PH, R, p, x, centre[1])
-    _approach(loop, point, q, force)
+    point = skin_point(PH, R, p, x, centre[1])
+    approach(loop, point, q, force)
     loop.step(Target(point, q, force), n_control=100)
     return centre
 

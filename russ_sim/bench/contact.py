@@ -112,11 +112,11 @@ def _setup(control_hz: float, gains: ImpedanceGains, scene: SceneConfig):
     return model, data, ControlLoop(model, data, gains=gains, control_hz=control_hz)
 
 
-def _skin_point(phantom: ArmPhantom, R_ph: np.ndarray, p_ph: np.ndarray, x: float, y: float) -> np.ndarray:
+def skin_point(phantom: ArmPhantom, R_ph: np.ndarray, p_ph: np.ndarray, x: float, y: float) -> np.ndarray:
     return R_ph @ np.array([x, y, phantom.top_height(x, y)[0, 0]]) + p_ph
 
 
-def _approach(loop: ControlLoop, point: np.ndarray, quat: np.ndarray, force: float, hover: float = 0.02) -> None:
+def approach(loop: ControlLoop, point: np.ndarray, quat: np.ndarray, force: float, hover: float = 0.02) -> None:
     """Move above `point`, then press: target on the skin, desired force on."""
     loop.step(Target(point + [0.0, 0.0, hover], quat, 0.0), n_control=int(1.5 / loop.control_dt))
     loop.step(Target(point, quat, force), n_control=int(1.5 / loop.control_dt))
@@ -135,8 +135,8 @@ def press(
     phantom = ArmPhantom()
     R_ph, p_ph = phantom_pose(model, data)
     quat = probe_down_quat(R_ph)
-    point = _skin_point(phantom, R_ph, p_ph, *station)
-    _approach(loop, point, quat, force)
+    point = skin_point(phantom, R_ph, p_ph, *station)
+    approach(loop, point, quat, force)
     n = int(hold / loop.control_dt)
     last = int(1.0 / loop.control_dt)
     f_true = np.zeros((n, 3))
@@ -182,7 +182,7 @@ def slide(
     quat = probe_down_quat(R_ph)
     x0, y0 = start
     skin = SkinSurface(phantom, (x0 - 0.02, x0 + distance + 0.02), (y0 - 0.03, y0 + 0.03))
-    _approach(loop, _skin_point(phantom, R_ph, p_ph, x0, y0), quat, force)
+    approach(loop, skin_point(phantom, R_ph, p_ph, x0, y0), quat, force)
     j_ind = model.jnt_qposadr[model.joint("tissue_indentation").id]
     n = int(round(distance / speed / loop.control_dt))
     v_world = np.r_[R_ph @ np.array([speed, 0.0, 0.0]), 0.0, 0.0, 0.0]
@@ -193,7 +193,7 @@ def slide(
     gap = np.zeros(n + 1)
     for k in range(n + 1):
         x = x0 + speed * t[k]
-        s = loop.step(Target(_skin_point(phantom, R_ph, p_ph, x, y0), quat, force, v_world))
+        s = loop.step(Target(skin_point(phantom, R_ph, p_ph, x, y0), quat, force, v_world))
         R_p = data.site_xmat[loop.index.site].reshape(3, 3)
         F[k] = -(R_p.T @ probe_contact_wrench(model, data))[2]
         F_est[k] = s.wrench.contact_force
