@@ -27,9 +27,10 @@
         <joint name="tissue_indentation" type="slide" axis="0 0 1" range="-0.03 0.0005"
                stiffness="1500.0" damping="20.0"/>
         <inertial pos="0 0 0" mass="0.05" diaginertia="1e-4 1e-4 1e-4"/>
+        <!-- Gel-coupled skin: the contact is frictionless (condim 1; gel lubricates it). -->
         <geom name="skin_collision" type="hfield" hfield="skin_surface" rgba="0.9 0.7 0.6 0.4" group="3"
               contype="2" conaffinity="0" priority="1" solref="0.008 1" solimp="0.95 0.99 0.0005"
-              friction="0.3 0.005 0.0001" condim="3"/>
+              condim="1"/>
       </body>
       <body name="aruco" pos="0.1900 0.0820 0.0005">
         <geom name="aruco_marker" type="box" size="0.0250 0.0250 0.0005"

@@ -35,7 +35,7 @@
               contype="1" conaffinity="1"/>
         <!-- Element face: capsule along the aperture (r 3 mm: a 6 mm elevation lens); its lowest line is the face (z = 0.085). -->
         <geom name="probe_face" type="capsule" size="0.003 0.01875" pos="0 0 0.082" quat="1 1 0 0"
-              material="probe_lens" group="2" contype="1" conaffinity="3" condim="3" friction="0.3 0.005 0.0001"/>
+              material="probe_lens" group="2" contype="1" conaffinity="3" condim="1"/>
         <site name="probe" pos="0 0 0.085" size="0.003" rgba="0 0.6 1 1" group="4"/>
       </body>
     </body>

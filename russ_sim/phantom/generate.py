@@ -224,9 +224,10 @@ def phantom_mjcf(ph: ArmPhantom, xs: np.ndarray, ys: np.ndarray, H: np.ndarray) 
         <joint name="tissue_indentation" type="slide" axis="0 0 1" range="-0.03 0.0005"
                stiffness="{TISSUE_STIFFNESS:.1f}" damping="{TISSUE_DAMPING:.1f}"/>
         <inertial pos="0 0 0" mass="{SURFACE_MASS}" diaginertia="1e-4 1e-4 1e-4"/>
+        <!-- Gel-coupled skin: the contact is frictionless (condim 1; gel lubricates it). -->
         <geom name="skin_collision" type="hfield" hfield="skin_surface" rgba="0.9 0.7 0.6 0.4" group="3"
               contype="2" conaffinity="0" priority="1" solref="0.008 1" solimp="0.95 0.99 0.0005"
-              friction="0.3 0.005 0.0001" condim="3"/>
+              condim="1"/>
       </body>
       <body name="aruco" pos="{mx:.4f} {my:.4f} 0.0005">
         <geom name="aruco_marker" type="box" size="{marker_full / 2:.4f} {marker_full / 2:.4f} 0.0005"
