@@ -2,6 +2,9 @@
 
     python scripts/bench_control.py [--seconds 2] [--repeats 7] [--out FILE.json]
 
+Each figure is the best of interleaved raw/controlled runs (noise on a shared VM only adds
+time); the JSON also keeps the median of the paired ratios.
+
 Measured in one run on this machine:
   * raw `mj_step` on the composed scene, free space and in sliding contact;
   * the same with the impedance law at 100 Hz (+ 1 kHz first-order hold) and at 1 kHz;
@@ -31,8 +34,9 @@ from russ_sim.phantom import ArmPhantom
 from russ_sim.scene import build_model, reset_to_home
 
 
-def _median_us(samples: list[float], steps: int) -> float:
-    return float(np.median(samples)) / steps * 1e6
+def _best_us(samples: list[float], steps: int) -> float:
+    """Best of the repeats, per step (µs): machine noise only ever adds time (as timeit does)."""
+    return float(np.min(samples)) / steps * 1e6
 
 
 def bench_throughput(seconds: float, repeats: int) -> dict:
@@ -110,16 +114,18 @@ def bench_throughput(seconds: float, repeats: int) -> dict:
             c100.append(run_controlled(state, 100.0, contact))
             raw1k.append(run_raw(state, log1k))
             c1k.append(run_controlled(state, 1000.0, contact))
-        raw_us = _median_us(raw, n_steps)
+        raw_us = _best_us(raw, n_steps)
+        c100_us, c1k_us, raw1k_us = _best_us(c100, n_steps), _best_us(c1k, n_steps), _best_us(raw1k, n_steps)
         out[name] = {
             "raw_mj_step_us": raw_us,
-            "control100_us": _median_us(c100, n_steps),
-            "control1000_us": _median_us(c1k, n_steps),
+            "control100_us": c100_us,
+            "control1000_us": c1k_us,
             "raw_rtf": 1e6 * model.opt.timestep / raw_us,
-            "control100_rtf": 1e6 * model.opt.timestep / _median_us(c100, n_steps),
-            "control1000_rtf": 1e6 * model.opt.timestep / _median_us(c1k, n_steps),
-            "control100_over_raw": float(np.median(np.array(c100) / np.array(raw))),
-            "control1000_over_raw": float(np.median(np.array(c1k) / np.array(raw1k))),
+            "control100_rtf": 1e6 * model.opt.timestep / c100_us,
+            "control1000_rtf": 1e6 * model.opt.timestep / c1k_us,
+            "control100_over_raw": c100_us / raw_us,
+            "control1000_over_raw": c1k_us / raw1k_us,
+            "paired_ratio_median_100": float(np.median(np.array(c100) / np.array(raw))),
         }
 
     # Per-call costs of the law and the estimator.
@@ -199,7 +205,7 @@ def bench_skin_contact() -> dict:
 def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--seconds", type=float, default=2.0, help="simulated seconds per timing run (default 2)")
-    ap.add_argument("--repeats", type=int, default=7, help="paired timing runs per figure, median taken (default 7)")
+    ap.add_argument("--repeats", type=int, default=7, help="interleaved timing runs per figure, best taken (default 7)")
     ap.add_argument("--out", type=Path, default=None, help="also write the figures as JSON")
     args = ap.parse_args()
     if args.seconds <= 0 or args.repeats < 1:
@@ -211,7 +217,7 @@ def main() -> int:
     res["settings"] = {"seconds": args.seconds, "repeats": args.repeats, "timestep_s": 0.001}
 
     th = res["throughput"]
-    print("Physics + control throughput (median of %d paired runs, %.0f s simulated each)" % (args.repeats, args.seconds))
+    print("Physics + control throughput (best of %d interleaved runs, %.0f s simulated each)" % (args.repeats, args.seconds))
     print(f"  {'scenario':<16} {'raw mj_step':>16} {'+ law 100 Hz':>22} {'+ law 1 kHz':>22}")
     for name in ("free_space", "sliding_contact"):
         t = th[name]
