@@ -134,44 +134,54 @@ def log2_mantissa_table() -> np.ndarray:
 
 
 @njit(cache=True, fastmath=True)
-def psf_power(src_re, src_im, psf_axial, psf_lateral, tgc_gain, tr, ti, power):
-    """power = |PSF ⊛ sources|² × TGC² (separable baseband PSF; row-wise loops vectorise).
-    tr, ti: (H, W) float32 scratch for the axial pass."""
+def _box_rows(a, half, tmp):
+    """In place: a[v] ← Σ_{|k| ≤ half} a[v + k] along axis 0 (zero outside), via prefix sums."""
+    H, W = a.shape
+    for u in range(W):
+        tmp[0, u] = np.float32(0.0)
+    for v in range(H):
+        for u in range(W):
+            tmp[v + 1, u] = tmp[v, u] + a[v, u]
+    for v in range(H):
+        hi = min(H, v + half + 1)
+        lo = max(0, v - half)
+        for u in range(W):
+            a[v, u] = tmp[hi, u] - tmp[lo, u]
+
+
+@njit(cache=True, fastmath=True)
+def _box_cols(row, half, tmp):
+    """In place along one row: row[u] ← Σ_{|k| ≤ half} row[u + k] (zero outside)."""
+    W = row.shape[0]
+    tmp[0] = np.float32(0.0)
+    for u in range(W):
+        tmp[u + 1] = tmp[u] + row[u]
+    for u in range(W):
+        row[u] = tmp[min(W, u + half + 1)] - tmp[max(0, u - half)]
+
+
+@njit(cache=True, fastmath=True)
+def psf_power(src_re, src_im, axial_half, lateral_half, gain, tgc_gain, tmp, power):
+    """power = |PSF ⊛ sources|² × TGC², the baseband PSF being three box filters along
+    each axis (a Gaussian to within a few per cent — central limit theorem), which costs
+    a few additions per pixel instead of a 7 × 13-tap convolution.
+    axial_half, lateral_half: half-widths of the boxes; gain: the PSF's total weight;
+    tmp: (H + 1, W) float32 scratch. src_re, src_im are overwritten."""
     H, W = src_re.shape
-    ka = psf_axial.shape[0] // 2
-    kl = psf_lateral.shape[0] // 2
+    for _ in range(3):
+        _box_rows(src_re, axial_half, tmp)
+        _box_rows(src_im, axial_half, tmp)
+    row_tmp = np.empty(W + 1, dtype=np.float32)
     for v in range(H):
-        trv = tr[v]
-        tiv = ti[v]
-        trv[:] = np.float32(0.0)
-        tiv[:] = np.float32(0.0)
-        for t in range(-ka, ka + 1):
-            vv = v - t
-            if 0 <= vv < H:
-                w = psf_axial[t + ka]
-                sr = src_re[vv]
-                si = src_im[vv]
-                for u in range(W):
-                    trv[u] += w * sr[u]
-                    tiv[u] += w * si[u]
-    br = np.empty(W, dtype=np.float32)
-    bi = np.empty(W, dtype=np.float32)
-    for v in range(H):
-        trv = tr[v]
-        tiv = ti[v]
-        br[:] = np.float32(0.0)
-        bi[:] = np.float32(0.0)
-        for t in range(-kl, kl + 1):
-            w = psf_lateral[t + kl]
-            lo = max(0, t)
-            hi = min(W, W + t)
-            for u in range(lo, hi):
-                br[u] += w * trv[u - t]
-                bi[u] += w * tiv[u - t]
-        g2 = tgc_gain[v] * tgc_gain[v]
+        rr = src_re[v]
+        ri = src_im[v]
+        for _ in range(3):
+            _box_cols(rr, lateral_half, row_tmp)
+            _box_cols(ri, lateral_half, row_tmp)
+        g2 = (gain * tgc_gain[v]) ** 2
         pv = power[v]
         for u in range(W):
-            pv[u] = (br[u] * br[u] + bi[u] * bi[u]) * g2 + np.float32(1e-30)
+            pv[u] = (rr[u] * rr[u] + ri[u] * ri[u]) * g2 + np.float32(1e-30)
 
 
 @njit(cache=True)

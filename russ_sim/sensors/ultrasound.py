@@ -18,8 +18,9 @@ Per scanline (image column):
     where the acoustic impedance jumps along the beam (R = ((Z₂−Z₁)/(Z₂+Z₁))²), with
     transmission (1 − R) and two-way attenuation 2·α·f·depth accumulated down the
     scanline (bone: strong reflection and 15 dB/cm/MHz ⇒ shadow below);
-  * imaging — baseband (I/Q) point-spread function, Gaussian with the axial and lateral
-    resolution below, on complex scatterers; envelope detection (Rayleigh speckle), time-
+  * imaging — baseband (I/Q) point-spread function with the axial and lateral resolution
+    below (three box filters per axis: a Gaussian to a few per cent), on complex
+    scatterers; envelope detection (Rayleigh speckle), time-
     gain compensation for 0.5 dB/cm/MHz soft tissue, log compression over `dynamic_range`.
 Tissue numbers: FACTS.md §4 (speed, impedance, attenuation); echogenicities are ours.
 """
@@ -122,13 +123,14 @@ class UltrasoundProbe:
         centre = self.phantom.artery_centerline(stations)
         self._art_x, self._art_y, self._art_z = stations, centre[:, 1], centre[:, 2]
         self._art_r = self.phantom.artery_radius(stations)
-        self._psf_axial, self._psf_lateral = self._psf()
+        self._axial_half, self._lateral_half, self._psf_gain = self._psf()
         self._compression = np.exp(-self.s / config.compression_depth)
         # Two-way attenuation over one pixel of depth, per tissue: 2·α·f·dz (dB).
         self._step_gain = 10 ** (-2 * TISSUE_ALPHA * (config.frequency / 1e6) * (self.dz * 100) / 20)
         self._scatter = scatter_tables()
         self._log2_table = log2_mantissa_table()
-        self._scratch = tuple(np.empty((config.height, config.width), dtype=np.float32) for _ in range(5))
+        self._scratch = tuple(np.empty((config.height, config.width), dtype=np.float32) for _ in range(3))
+        self._row_scratch = np.empty((config.height + 1, config.width), dtype=np.float32)
         tgc_db = 2 * SOFT_TISSUE_ALPHA * (config.frequency / 1e6) * (self.s * 100)
         self._tgc = (10 ** (tgc_db / 20)).astype(np.float32)
         # Face–air reverberation of an uncoupled scanline: decaying bright bands under the face.
@@ -138,20 +140,18 @@ class UltrasoundProbe:
         self._reverb[:n_rev:period] = 1.2 * np.exp(-np.arange(0, n_rev, period) * self.dz / 0.001)
         self._last: BModeFrame | None = None
 
-    def _psf(self):
+    def _psf(self) -> tuple[int, int, float]:
+        """Baseband (I/Q) PSF as three box filters per axis: half-widths (axial, lateral)
+        whose summed variance 3·((2h+1)² − 1)/12 matches the Gaussian of the configured
+        FWHM, and the total weight (that of the Gaussian envelope, for a calibrated gain).
+        The 7.6 MHz carrier is demodulated away (at 0.1 mm/px it would alias: its round-trip
+        period is 0.1 mm); the complex scatterers carry the phase instead."""
         c = self.config
-        dz = self.dz
-        sig_z = c.axial_resolution / 2.355
-        sig_y = c.lateral_resolution / 2.355
-        # Baseband (I/Q) PSF: the 7.6 MHz carrier is demodulated away (at 0.1 mm/px it would
-        # alias: its round-trip period is 0.1 mm); the scatterers carry the phase instead.
-        # Truncated at ±2.5σ (the tails hold < 1.3 % of the weight).
-        z = np.arange(-int(np.ceil(2.5 * sig_z / dz)), int(np.ceil(2.5 * sig_z / dz)) + 1) * dz
-        env = np.exp(-0.5 * (z / sig_z) ** 2)
-        dy = c.aperture / c.width
-        y = np.arange(-int(np.ceil(2.5 * sig_y / dy)), int(np.ceil(2.5 * sig_y / dy)) + 1) * dy
-        lat = np.exp(-0.5 * (y / sig_y) ** 2)
-        return env.astype(np.float32), (lat / lat.sum()).astype(np.float32)
+        sig_z = c.axial_resolution / 2.355 / self.dz  # pixels
+        sig_y = c.lateral_resolution / 2.355 / (c.aperture / c.width)
+        half = [max(1, int(round((np.sqrt(4 * s**2 + 1) - 1) / 2))) for s in (sig_z, sig_y)]
+        gain = np.sqrt(2 * np.pi) * sig_z / float((2 * half[0] + 1) ** 3 * (2 * half[1] + 1) ** 3)
+        return half[0], half[1], float(gain)
 
     def plane_points(self, data: mujoco.MjData) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """Phantom-frame origin of each scanline's face point, the beam and lateral axes."""
@@ -181,7 +181,7 @@ class UltrasoundProbe:
         # squeezed (pressed in) or pulled up (bulge): the skin stays at the face, deep
         # anatomy keeps its true position (lookup depth s + gap·exp(−s/λ)).
         H, W = c.height, c.width
-        src_re, src_im, power, tr, ti = self._scratch  # reused every frame (float32: twice the SIMD width)
+        src_re, src_im, power = self._scratch  # reused every frame (float32: twice the SIMD width)
         mask = np.empty((H, W), dtype=np.bool_)
         scanline_sources(
             face, beam, np.clip(gap, -0.05, 0.05), coupled, self.s, self._compression,
@@ -190,7 +190,8 @@ class UltrasoundProbe:
             self.phantom.params.artery_wall, TISSUE_Z, self._step_gain, TISSUE_ECHO,
             c.seed, 0.2, 3.0, self._reverb, *self._scatter, src_re, src_im, mask,
         )
-        psf_power(src_re, src_im, self._psf_axial, self._psf_lateral, self._tgc, tr, ti, power)
+        psf_power(src_re, src_im, self._axial_half, self._lateral_half, np.float32(self._psf_gain), self._tgc,
+                  self._row_scratch, power)
         image = np.empty((H, W), dtype=np.uint8)
         log_compress(power.view(np.int32), self._log2_table, c.dynamic_range, image)
         self._last = BModeFrame(float(data.time), image, mask, coupled)
