@@ -36,7 +36,7 @@ def _median_ms(fn, frames: int) -> tuple[float, float]:
         fn()
         t.append(time.perf_counter() - t0)
     t = np.array(t) * 1e3
-    return float(np.median(t)), float(np.percentile(t, 90) - np.percentile(t, 10))
+    return float(np.median(t)), float(np.percentile(t, 90) - np.percentile(t, 10)), float(t.min())
 
 
 def main() -> int:
@@ -89,12 +89,12 @@ def main() -> int:
     warm = np.abs(confidence_map(img1, method="fast", initial=exact0) - exact1)
     res["confidence_fast_cold_error"] = (float(cold.mean()), float(cold.max()))
     res["confidence_fast_warm_error"] = (float(warm.mean()), float(warm.max()))
-    print(f"Sensors at default settings (median of {args.frames} frames; spread = p90 − p10)")
+    print(f"Sensors at default settings (median of {args.frames} frames, and the best frame)")
     print(f"  RGB-D {cfg.width}x{cfg.height} capture (render + depth model + noise): "
-          f"{res['rgbd_capture_ms'][0]:.1f} ms (±{res['rgbd_capture_ms'][1]:.1f})   goal ≤ 25 ms")
+          f"{res['rgbd_capture_ms'][0]:.1f} ms (best {res['rgbd_capture_ms'][2]:.1f})   goal ≤ 25 ms")
     print(f"    of which the one-pass RGB + depth render: {res['rgbd_render_only_ms'][0]:.1f} ms")
     print(f"  ground-truth segmentation (on request): {res['segmentation_ms'][0]:.1f} ms")
-    print(f"  B-mode 375x550 (probe pressed on the arm): {res['bmode_ms'][0]:.1f} ms   goal ≤ 10 ms")
+    print(f"  B-mode 375x550 (probe pressed on the arm): {res['bmode_ms'][0]:.1f} ms (best {res['bmode_ms'][2]:.1f})   goal ≤ 10 ms")
     print(f"  confidence map 550x375, exact (SuperLU): {res['confidence_exact_ms'][0]:.0f} ms")
     print(f"  confidence map 550x375, fast from scratch: {res['confidence_fast_cold_ms'][0]:.0f} ms, "
           f"error vs exact mean {res['confidence_fast_cold_error'][0]:.4f} / max {res['confidence_fast_cold_error'][1]:.4f}")
