@@ -140,24 +140,28 @@ def test_far_target_is_clipped_and_reported(scene):
 
 
 def test_target_past_joint_limit_is_stopped_and_reported(scene):
-    """Turning the probe 200° about its axis needs joint 7 past ±175°: the limit spring
-    holds the joint inside its range, and the output says so."""
+    """A target that keeps turning the probe about its own axis (always 10° ahead of the
+    current orientation, as a held 'rotate' command) winds the arm up until a joint reaches
+    its limit: the limit spring holds every joint inside its range, and the output says so."""
     m, d = scene
     loop = ControlLoop(m, d)
-    p0, q0 = _pose(m, d)
+    p0, _ = _pose(m, d)
+    c, s_ = np.cos(np.radians(10.0)), np.sin(np.radians(10.0))
+    Rz = np.array([[c, -s_, 0], [s_, c, 0], [0, 0, 1]])
     seen_limit = False
-    for k in range(400):
-        R0 = d.site_xmat[m.site("probe").id].reshape(3, 3) if k == 0 else R0
-        ang = np.radians(min(200.0, 2.0 * k))  # rotate steadily about the probe's z
-        Rz = np.array([[np.cos(ang), -np.sin(ang), 0], [np.sin(ang), np.cos(ang), 0], [0, 0, 1]])
+    for _ in range(600):
+        R = d.site_xmat[m.site("probe").id].reshape(3, 3)
         qt = np.empty(4)
-        mujoco.mju_mat2Quat(qt, (R0 @ Rz).ravel())
-        s = loop.step(Target(p0, qt, 0.0))
-        seen_limit |= s.control.joint_limit_active
+        mujoco.mju_mat2Quat(qt, (R @ Rz).ravel())
+        out = loop.step(Target(p0, qt, 0.0))
+        seen_limit |= out.control.joint_limit_active
         assert np.all(np.isfinite(d.qpos))
     assert seen_limit
-    j7 = d.qpos[loop.index.qpos[6]]
-    assert abs(j7) <= loop.index.q_high[6] + 0.01
+    q = d.qpos[loop.index.qpos]
+    assert np.all(q >= loop.index.q_low - 0.01) and np.all(q <= loop.index.q_high + 0.01)
+    # The winding went as far as a range allows: some joint sits in its limit margin.
+    margin = ImpedanceGains().joint_limit_margin
+    assert np.any((q < loop.index.q_low + margin) | (q > loop.index.q_high - margin))
 
 
 def test_law_is_a_pure_function(scene):
@@ -169,18 +173,18 @@ def test_law_is_a_pure_function(scene):
     for a, b in zip(before, (d.qpos, d.qvel, d.ctrl, d.qacc)):
         np.testing.assert_array_equal(a, b)
     assert out.torque.shape == (7,) and np.all(np.isfinite(out.torque))
-    # The reported joint stiffness is the derivative of the law: check by finite differences.
+    # The reported joint stiffness is the derivative of the law: check every column by
+    # finite differences. They agree to ~2 %: the hold leaves out ∂b/∂q and ∂J/∂q terms.
     idx = robot_index(m)
-    dq = np.zeros(7)
-    dq[3] = 1e-6
-    d2 = mujoco.MjData(m)
-    d2.qpos[:] = d.qpos
-    d2.qpos[idx.qpos] += dq
-    mujoco.mj_forward(m, d2)
-    out2 = impedance_torques(m, d2, Target(p0 + 0.01, q0, 2.0), ImpedanceGains(), idx)
-    fd = -(out2.tau_unclipped - out.tau_unclipped) / 1e-6
-    # Matches up to the gravity/Coriolis and Jacobian-rate terms the hold leaves out.
-    assert np.linalg.norm(fd - out.stiffness_joint[:, 3]) < 0.05 * np.linalg.norm(out.stiffness_joint[:, 3]) + 20.0
+    for j in range(7):
+        d2 = mujoco.MjData(m)
+        d2.qpos[:] = d.qpos
+        d2.qpos[idx.qpos[j]] += 1e-6
+        mujoco.mj_forward(m, d2)
+        out2 = impedance_torques(m, d2, Target(p0 + 0.01, q0, 2.0), ImpedanceGains(), idx)
+        fd = -(out2.tau_unclipped - out.tau_unclipped) / 1e-6
+        col = out.stiffness_joint[:, j]
+        assert np.linalg.norm(fd - col) < 0.025 * np.linalg.norm(col) + 2.0, j
 
 
 def test_control_rate_must_divide_physics_rate(scene):

@@ -86,3 +86,9 @@ def test_rotation_error_kernel_matches_mujoco(rng):
         mujoco.mju_quat2Vel(ref, qe, 1.0)
         if np.linalg.norm(ref) < np.pi - 1e-3:
             np.testing.assert_allclose(ours, ref, atol=1e-7)
+
+
+def test_home_posture_constant_is_the_keyframe(scene_model):
+    from russ_sim.control import HOME_QPOS
+
+    np.testing.assert_allclose(scene_model.key("home").qpos[:7], HOME_QPOS, atol=1e-9)

@@ -2,7 +2,6 @@
 
 import os
 
-import mujoco
 import numpy as np
 import pytest
 

@@ -19,9 +19,6 @@ from russ_sim.control import ControlLoop, ImpedanceGains, Target, probe_contact_
 from russ_sim.phantom import ArmPhantom
 from russ_sim.scene import SceneConfig, build_model, reset_to_home
 
-FACE_HALF_APERTURE = 0.01875  # m, half of the 37.5 mm aperture
-
-
 def phantom_pose(model: mujoco.MjModel, data: mujoco.MjData) -> tuple[np.ndarray, np.ndarray]:
     """(R, p) of the phantom frame in the base frame (from MuJoCo: ground truth)."""
     bid = model.body("phantom").id
@@ -70,7 +67,8 @@ def face_skin_gap(
     sid = model.site("probe").id
     centre = R_ph.T @ (data.site_xpos[sid] - p_ph)
     y_dir = R_ph.T @ data.site_xmat[sid].reshape(3, 3)[:, 1]
-    s = np.linspace(-FACE_HALF_APERTURE, FACE_HALF_APERTURE, n)
+    half_aperture = model.geom_size[model.geom("probe_face").id][1]  # capsule half-length
+    s = np.linspace(-half_aperture, half_aperture, n)
     pts = centre[None, :] + s[:, None] * y_dir[None, :]
     return float(np.min(pts[:, 2] - (skin.height(pts[:, :2]) + indentation)))
 

@@ -21,7 +21,6 @@ the simulation loop writes `data.ctrl`.
 from __future__ import annotations
 
 import functools
-import math
 from dataclasses import dataclass
 from typing import NamedTuple
 

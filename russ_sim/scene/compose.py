@@ -17,7 +17,6 @@ import numpy as np
 
 from russ_sim import paths
 
-from russ_sim.control.impedance import HOME_QPOS
 
 
 @dataclass(frozen=True)
@@ -94,8 +93,7 @@ def build_model(config: SceneConfig = SceneConfig()) -> mujoco.MjModel:
 
 
 def reset_to_home(model: mujoco.MjModel, data: mujoco.MjData) -> None:
-    """Robot at `home`, tissue at rest, phantom at its mount pose; forward kinematics done."""
-    mujoco.mj_resetData(model, data)  # mocap bodies go to their model pose (the mount)
-    for i in range(7):
-        data.qpos[model.jnt_qposadr[model.joint(f"joint{i + 1}").id]] = HOME_QPOS[i]
+    """Keyframe `home` (iiwa14.xml; attached with the robot): robot at home, tissue at rest,
+    phantom at its mount pose; forward kinematics done."""
+    mujoco.mj_resetDataKeyframe(model, data, model.key("home").id)
     mujoco.mj_forward(model, data)

@@ -8,30 +8,39 @@ import mujoco
 import numpy as np
 
 
-def make_renderer(model: mujoco.MjModel, height: int, width: int) -> mujoco.Renderer:
-    """A `mujoco.Renderer`; raises RuntimeError naming the backends to try if GL fails."""
+def _check_size(model: mujoco.MjModel, height: int, width: int) -> None:
     if height > model.vis.global_.offheight or width > model.vis.global_.offwidth:
         raise ValueError(
             f"render size {width}x{height} exceeds the scene's offscreen buffer "
             f"{model.vis.global_.offwidth}x{model.vis.global_.offheight} (envs/scene.xml <global offwidth/offheight>)"
         )
+
+
+def _gl_error(exc: Exception) -> RuntimeError:
+    """One clear message for a GL context that failed to load, naming what to try."""
+    backend = os.environ.get("MUJOCO_GL", "(default)")
+    from mujoco.rendering.classic import gl_context
+
+    chosen = getattr(gl_context, "_MUJOCO_GL", None)  # what mujoco read when it was imported
+    if chosen is not None and chosen != os.environ.get("MUJOCO_GL", "").lower():
+        return RuntimeError(
+            f"mujoco was imported before russ_sim picked MUJOCO_GL={backend} and uses "
+            f"'{chosen or 'glfw'}' ({exc}). Import russ_sim before mujoco, or set MUJOCO_GL=egl in the environment."
+        )
+    return RuntimeError(
+        f"No OpenGL backend could be loaded for offscreen rendering (MUJOCO_GL={backend}: {exc}). "
+        "Set MUJOCO_GL=egl (Mesa/NVIDIA EGL, no display needed), MUJOCO_GL=osmesa (software), "
+        "or MUJOCO_GL=glfw with a display; on Debian install libegl1 and libgl1."
+    )
+
+
+def make_renderer(model: mujoco.MjModel, height: int, width: int) -> mujoco.Renderer:
+    """A `mujoco.Renderer`; raises RuntimeError naming the backends to try if GL fails."""
+    _check_size(model, height, width)
     try:
         return mujoco.Renderer(model, height=height, width=width)
     except Exception as exc:  # GL context creation fails in backend-specific ways
-        backend = os.environ.get("MUJOCO_GL", "(default)")
-        from mujoco.rendering.classic import gl_context
-
-        chosen = getattr(gl_context, "_MUJOCO_GL", None)  # what mujoco read when it was imported
-        if chosen is not None and chosen != os.environ.get("MUJOCO_GL", "").lower():
-            raise RuntimeError(
-                f"mujoco was imported before russ_sim picked MUJOCO_GL={backend} and uses "
-                f"'{chosen or 'glfw'}' ({exc}). Import russ_sim before mujoco, or set MUJOCO_GL=egl in the environment."
-            ) from exc
-        raise RuntimeError(
-            f"No OpenGL backend could be loaded for offscreen rendering (MUJOCO_GL={backend}: {exc}). "
-            "Set MUJOCO_GL=egl (Mesa/NVIDIA EGL, no display needed), MUJOCO_GL=osmesa (software), "
-            "or MUJOCO_GL=glfw with a display; on Debian install libegl1 and libgl1."
-        ) from exc
+        raise _gl_error(exc) from exc
 
 
 class RGBDRenderer:
@@ -44,17 +53,16 @@ class RGBDRenderer:
     """
 
     def __init__(self, model: mujoco.MjModel, height: int, width: int, max_geom: int = 2000) -> None:
-        if height > model.vis.global_.offheight or width > model.vis.global_.offwidth:
-            raise ValueError(
-                f"render size {width}x{height} exceeds the scene's offscreen buffer "
-                f"{model.vis.global_.offwidth}x{model.vis.global_.offheight} (envs/scene.xml <global offwidth/offheight>)"
-            )
-        make_renderer(model, 1, 1).close()  # fail early, with the clear message, if GL cannot load
+        _check_size(model, height, width)
         self.model = model
         self.height, self.width = height, width
-        self._gl = mujoco.GLContext(width, height)
-        self._gl.make_current()
-        self._con = mujoco.MjrContext(model, mujoco.mjtFontScale.mjFONTSCALE_150)
+        self._gl = None
+        try:
+            self._gl = mujoco.GLContext(width, height)
+            self._gl.make_current()
+            self._con = mujoco.MjrContext(model, mujoco.mjtFontScale.mjFONTSCALE_150)
+        except Exception as exc:  # GL context creation fails in backend-specific ways
+            raise _gl_error(exc) from exc
         mujoco.mjr_setBuffer(mujoco.mjtFramebuffer.mjFB_OFFSCREEN, self._con)
         self._con.readDepthMap = mujoco.mjtDepthMap.mjDEPTH_ZEROFAR  # as mujoco.Renderer reads it
         self._scene = mujoco.MjvScene(model, maxgeom=max_geom)
