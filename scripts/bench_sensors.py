@@ -77,29 +77,43 @@ def main() -> int:
 
     from russ_sim.sensors.confidence import confidence_map
 
+    from russ_sim.sensors.confidence import _solve_fast, edge_weights
+
+    twin = probe.render(data).image  # the pressed frame above: speckle, lumen, bone-free
     img0 = speckle_image(seed=0, shadow_cols=60, lumen=((250, 190), 40))
     img1 = speckle_image(seed=1, shadow_cols=60, lumen=((252, 190), 40))
     reps = max(3, args.frames // 10)
-    exact0 = confidence_map(img0, method="exact")
-    exact1 = confidence_map(img1, method="exact")
-    res["confidence_exact_ms"] = _median_ms(lambda: confidence_map(img1, method="exact"), reps)
-    res["confidence_fast_cold_ms"] = _median_ms(lambda: confidence_map(img1, method="fast"), reps)
-    res["confidence_fast_warm_ms"] = _median_ms(lambda: confidence_map(img1, method="fast", initial=exact0), reps)
-    cold = np.abs(confidence_map(img1, method="fast") - exact1)
-    warm = np.abs(confidence_map(img1, method="fast", initial=exact0) - exact1)
-    res["confidence_fast_cold_error"] = (float(cold.mean()), float(cold.max()))
-    res["confidence_fast_warm_error"] = (float(warm.mean()), float(warm.max()))
+    conf = {}
+    for name, img, prev in (("twin", twin, None), ("shadow", img1, img0)):
+        exact = confidence_map(img, method="exact")
+        entry = {"exact_ms": _median_ms(lambda img=img: confidence_map(img, method="exact"), reps),
+                 "fast_ms": _median_ms(lambda img=img: confidence_map(img, method="fast"), reps),
+                 "iterations": _solve_fast(edge_weights(img), *img.shape, 1e-6, None)[1]}
+        err = np.abs(confidence_map(img, method="fast") - exact)
+        entry["fast_error_mean_max"] = (float(err.mean()), float(err.max()))
+        if prev is not None:  # the next frame of a sweep, warm-started from the previous map
+            start = confidence_map(prev, method="exact")
+            entry["warm_ms"] = _median_ms(
+                lambda img=img, start=start: confidence_map(img, method="fast", initial=start), reps)
+            err = np.abs(confidence_map(img, method="fast", initial=start) - exact)
+            entry["warm_error_mean_max"] = (float(err.mean()), float(err.max()))
+        conf[name] = entry
+    res["confidence"] = conf
     print(f"Sensors at default settings (median of {args.frames} frames, and the best frame)")
     print(f"  RGB-D {cfg.width}x{cfg.height} capture (render + depth model + noise): "
           f"{res['rgbd_capture_ms'][0]:.1f} ms (best {res['rgbd_capture_ms'][2]:.1f})   goal ≤ 25 ms")
     print(f"    of which the one-pass RGB + depth render: {res['rgbd_render_only_ms'][0]:.1f} ms")
     print(f"  ground-truth segmentation (on request): {res['segmentation_ms'][0]:.1f} ms")
     print(f"  B-mode 375x550 (probe pressed on the arm): {res['bmode_ms'][0]:.1f} ms (best {res['bmode_ms'][2]:.1f})   goal ≤ 10 ms")
-    print(f"  confidence map 550x375, exact (SuperLU): {res['confidence_exact_ms'][0]:.0f} ms")
-    print(f"  confidence map 550x375, fast from scratch: {res['confidence_fast_cold_ms'][0]:.0f} ms, "
-          f"error vs exact mean {res['confidence_fast_cold_error'][0]:.4f} / max {res['confidence_fast_cold_error'][1]:.4f}")
-    print(f"  confidence map 550x375, fast warm-started from the previous frame: {res['confidence_fast_warm_ms'][0]:.0f} ms, "
-          f"error mean {res['confidence_fast_warm_error'][0]:.4f} / max {res['confidence_fast_warm_error'][1]:.4f}   goal ≤ 50 ms")
+    for name, label in (("twin", "twin B-mode frame"), ("shadow", "speckle + lumen + 60-column shadow")):
+        e = conf[name]
+        print(f"  confidence map 550x375, {label}: exact (SuperLU) {e['exact_ms'][0]:.0f} ms; "
+              f"fast {e['fast_ms'][0]:.0f} ms (best {e['fast_ms'][2]:.0f}, {e['iterations']} CG iterations, "
+              f"{e['exact_ms'][0] / e['fast_ms'][0]:.1f}x faster), error vs exact mean "
+              f"{e['fast_error_mean_max'][0]:.4f} / max {e['fast_error_mean_max'][1]:.4f}   goal ≤ 50 ms")
+        if "warm_ms" in e:
+            print(f"    warm-started from the previous frame's map: {e['warm_ms'][0]:.0f} ms, error mean "
+                  f"{e['warm_error_mean_max'][0]:.4f} / max {e['warm_error_mean_max'][1]:.4f}")
     if args.out:
         out = {"figures_ms": res, "settings": {"camera": cfg.__dict__},
                "machine": {"cpu_count": os.cpu_count(), "platform": platform.platform(), "mujoco": mujoco.__version__}}

@@ -67,3 +67,91 @@ def test_bad_images_are_refused(bad):
 def test_unknown_method_names_the_choices():
     with pytest.raises(ValueError, match="fast"):
         confidence_map(np.zeros((10, 10)), method="amg")
+
+
+# --- the multigrid behind method="fast" -------------------------------------------------
+
+def _random_stencil(H, W, seed=0):
+    from russ_sim.sensors import _confidence_mg as mg
+
+    rng = np.random.default_rng(seed)
+    shapes = [(H - 1, W), (H, W - 1), (H - 1, W - 1), (H - 1, W - 1)]
+    weights = [np.exp(-rng.uniform(0.0, 12.0, s)) + 1e-5 for s in shapes]  # 10⁻⁵ … 1, like the map
+    return mg.fine_stencil(*weights)
+
+
+def _dense(C, S, E, SE, NE):
+    from russ_sim.sensors import _confidence_mg as mg
+
+    m, n = C.shape
+    A = np.zeros((m * n, m * n))
+    for c in range(m):
+        for r in range(n):
+            for dc in (-1, 0, 1):
+                for dr in (-1, 0, 1):
+                    if 0 <= c + dc < m and 0 <= r + dr < n:
+                        A[c * n + r, (c + dc) * n + r + dr] = mg._entry(C, S, E, SE, NE, c, r, dc, dr)
+    return A
+
+
+@pytest.mark.parametrize("W", [6, 7])
+def test_galerkin_coarse_operator_is_pt_a_p(W):
+    from russ_sim.sensors import _confidence_mg as mg
+
+    C, S, E, SE, NE, _ = _random_stencil(9, W)
+    A = _dense(C, S, E, SE, NE)
+    assert np.allclose(A, A.T)
+    pw, pe = mg.interpolation_weights(C, S, E, SE, NE)
+    m, n = C.shape
+    mc = (m + 1) // 2
+    P = np.zeros((m * n, mc * n))
+    for c in range(m):
+        for r in range(n):
+            if c % 2 == 0:
+                P[c * n + r, (c // 2) * n + r] = 1.0
+            else:
+                P[c * n + r, (c // 2) * n + r] = pw[c, r]
+                if c + 1 < m:
+                    P[c * n + r, (c // 2 + 1) * n + r] = pe[c, r]
+    coarse = _dense(*mg.galerkin(C, S, E, SE, NE, pw, pe))
+    assert np.allclose(coarse, P.T @ A @ P, rtol=1e-12, atol=1e-14)
+    # interpolation reproduces a constant away from the last column
+    assert np.allclose((pw + pe)[1:m - 1:2], 1.0)
+
+
+def test_strip_relaxation_solves_its_two_columns_exactly():
+    from russ_sim.sensors import _confidence_mg as mg
+
+    C, S, E, SE, NE, b = _random_stencil(12, 7, seed=3)
+    x = np.random.default_rng(1).normal(size=b.shape)
+    f = mg.strip_factor(C, S, E, SE, NE)
+    y0, y1 = np.empty(C.shape[1]), np.empty(C.shape[1])
+    mg._relax_strip(C, S, E, SE, NE, f, b, x, 2, y0, y1)
+    Ax = np.empty_like(b)
+    mg.apply_operator(C, S, E, SE, NE, x, Ax)
+    assert np.abs((b - Ax)[2:4]).max() < 1e-12
+    assert np.abs((b - Ax)[0]).max() > 1e-3  # untouched columns keep their residual
+
+
+def test_v_cycle_is_a_symmetric_positive_preconditioner():
+    from russ_sim.sensors import _confidence_mg as mg
+
+    C, S, E, SE, NE, _ = _random_stencil(40, 25, seed=5)
+    h = mg.Hierarchy(C, S, E, SE, NE)
+    rng = np.random.default_rng(2)
+    u, v = rng.normal(size=C.shape), rng.normal(size=C.shape)
+    Mu, Mv = h.v_cycle(u), h.v_cycle(v)
+    assert abs(np.sum(v * Mu) - np.sum(u * Mv)) < 1e-9 * np.sqrt(np.sum(u * Mu) * np.sum(v * Mv))
+    assert np.sum(u * Mu) > 0 and np.sum(v * Mv) > 0
+
+
+def test_multigrid_solves_a_homogeneous_anisotropic_image_in_a_few_iterations():
+    from russ_sim.sensors.confidence import _solve_fast
+
+    # A flat image: vertical weights 1, every non-vertical edge at the γ penalty (~1e-5),
+    # the anisotropy that defeats point smoothers; the line-based cycle shrugs it off.
+    w = edge_weights(np.full((550, 375), 80.0))
+    x, iterations = _solve_fast(w, 550, 375, 1e-8, None)
+    assert 0 < iterations <= 6
+    # and the answer is the 1-D random walk between the seeds: linear in depth
+    assert np.allclose(x[:, 100], np.linspace(1, 0, 550)[1:-1], atol=1e-6)

@@ -14,15 +14,15 @@ Defaults α = 2, β = 90, γ = 0.05.
 
 Two solvers of the SAME linear system:
   * "exact": SuperLU direct sparse solve at full resolution (the reference, ~1–3 s);
-  * "fast": conjugate gradients preconditioned by exact solves along every image column
-    (the vertical chains carry the strong couplings; horizontal and diagonal edges carry
-    the γ penalty), compiled with numba, stopped at a relative residual of `tol`. Its
-    error against "exact" is measured in tests/test_confidence.py and
-    scripts/bench_sensors.py. At the default tol = 1e-6 it is accurate (mean < 0.001) on
-    speckle frames and on twin frames with hard contact shadows, but not yet fast: it
-    needs ~500–1100 iterations (0.7–3 s) from scratch, fewer warm-started — a multigrid
-    preconditioner is the missing piece. Solving a downsampled image instead is not a valid shortcut
-    (mean error 0.17–0.24, FACTS.md §9): the full-resolution system is solved.
+  * "fast": conjugate gradients preconditioned by a semicoarsening multigrid V-cycle
+    (column-line smoother, Schaffer interpolation, Galerkin coarse operators; see
+    _confidence_mg), compiled with numba, stopped at a relative residual of `tol`. It
+    needs ~20–30 iterations on twin frames: speckle leaves small pixel islands tied to
+    the rest by ε-weight edges, near-null modes that the residual understates (at
+    tol 1e-4 the mean error is still 0.02–0.03). Its error against "exact" is measured in
+    tests/test_confidence.py and scripts/bench_sensors.py. Solving a downsampled image
+    instead is not a valid shortcut (mean error 0.17–0.24, FACTS.md §9): the
+    full-resolution system is solved.
 """
 
 from __future__ import annotations
@@ -35,8 +35,10 @@ import scipy.sparse as sp
 from numba import njit
 from scipy.sparse.linalg import spsolve
 
+from . import _confidence_mg as mg
+
 EPSILON = 1e-5  # added to every weight (reference code: 10e-6)
-MAX_ITERATIONS = 4000
+MAX_ITERATIONS = 200
 METHODS = ("fast", "exact")
 
 
@@ -90,10 +92,10 @@ def confidence_map(
 ) -> np.ndarray:
     """Confidence in [0, 1] per pixel, same shape as `image` (rows = depth).
 
-    method: "fast" (preconditioned CG, default) or "exact" (direct sparse solve).
-    tol: relative residual at which "fast" stops (1e-6 keeps the error < 0.01 even under
-    hard contact shadows, where the near-disconnected shadow region makes the residual
-    understate the error; 1e-5 does not). initial: a previous map of the same shape to
+    method: "fast" (multigrid-preconditioned CG, default) or "exact" (direct sparse solve).
+    tol: relative residual at which "fast" stops. 1e-6 keeps the error against "exact"
+    at mean ~1e-4 / max < 0.005 on twin frames with contact shadows; 1e-5 gives mean
+    ~0.001 / max ~0.02 (measured, scripts/bench_sensors.py). initial: a previous map of the same shape to
     start "fast" from (consecutive frames of a sweep are similar). If "fast" has not
     converged after `MAX_ITERATIONS`, the exact solve is used and a RuntimeWarning says so.
     """
@@ -111,7 +113,7 @@ def confidence_map(
             if initial.shape != a.shape:
                 raise ValueError(f"initial must have the image's shape {a.shape}, got {initial.shape}")
             x0 = np.ascontiguousarray(initial[1:-1])
-        x = _solve_fast(w, H, W, tol, x0)
+        x, _ = _solve_fast(w, H, W, tol, x0)
     out = np.empty((H, W), dtype=np.float32)
     out[0] = 1.0
     out[-1] = 0.0
@@ -165,76 +167,36 @@ def _solve_exact(w: EdgeWeights, H: int, W: int) -> np.ndarray:
     return x.reshape(n_rows, W)
 
 
-def _solve_fast(w: EdgeWeights, H: int, W: int, tol: float, x0: np.ndarray | None) -> np.ndarray:
-    deg = _degree(w, H, W)[1:-1]
-    b = _rhs(w, H, W)
-    x = np.zeros((H - 2, W)) if x0 is None else x0.copy()
-    iterations = _pcg_column_lines(
-        np.ascontiguousarray(w.vertical), np.ascontiguousarray(w.horizontal),
-        np.ascontiguousarray(w.diag_down_right), np.ascontiguousarray(w.diag_down_left),
-        deg, b, x, tol, MAX_ITERATIONS,
-    )
-    if iterations >= MAX_ITERATIONS:
-        warnings.warn(f"confidence_map: fast solver did not reach tol={tol} in {MAX_ITERATIONS} iterations; "
-                      "used the exact solve", RuntimeWarning, stacklevel=3)
-        return _solve_exact(w, H, W)
-    return x
-
-
-@njit(cache=True)
-def _apply_L(x, wv, wh, wd1, wd2, deg, out):
-    """out = L_U x over the unseeded rows (x row r is image row r + 1)."""
-    n, W = x.shape
-    for r in range(n):
-        i = r + 1  # image row
-        for j in range(W):
-            s = deg[r, j] * x[r, j]
-            if r > 0:
-                s -= wv[i - 1, j] * x[r - 1, j]
-                if j > 0:
-                    s -= wd1[i - 1, j - 1] * x[r - 1, j - 1]
-                if j < W - 1:
-                    s -= wd2[i - 1, j] * x[r - 1, j + 1]
-            if r < n - 1:
-                s -= wv[i, j] * x[r + 1, j]
-                if j < W - 1:
-                    s -= wd1[i, j] * x[r + 1, j + 1]
-                if j > 0:
-                    s -= wd2[i, j - 1] * x[r + 1, j - 1]
-            if j > 0:
-                s -= wh[i, j - 1] * x[r, j - 1]
-            if j < W - 1:
-                s -= wh[i, j] * x[r, j + 1]
-            out[r, j] = s
-
-
-@njit(cache=True)
-def _column_factor(wv, deg, cp, inv_denom):
-    """Thomas-algorithm factors of every column's tridiagonal vertical-chain system.
-    Interior row r couples to r+1 through wv[r+1, j] (image rows r+1 and r+2)."""
-    n, W = deg.shape
-    for j in range(W):
-        inv_denom[0, j] = 1.0 / deg[0, j]
-        cp[0, j] = -wv[1, j] * inv_denom[0, j] if n > 1 else 0.0
-    for r in range(1, n):
-        for j in range(W):
-            denom = deg[r, j] + wv[r, j] * cp[r - 1, j]
-            inv_denom[r, j] = 1.0 / denom
-            cp[r, j] = (-wv[r + 1, j] * inv_denom[r, j]) if r < n - 1 else 0.0
-
-
-@njit(cache=True)
-def _column_solve(rv, wv, cp, inv_denom, out):
-    """out = (column-chain part of L_U)⁻¹ rv, all columns at once, row by row."""
-    n, W = rv.shape
-    for j in range(W):
-        out[0, j] = rv[0, j] * inv_denom[0, j]
-    for r in range(1, n):
-        for j in range(W):
-            out[r, j] = (rv[r, j] + wv[r, j] * out[r - 1, j]) * inv_denom[r, j]
-    for r in range(n - 2, -1, -1):
-        for j in range(W):
-            out[r, j] -= cp[r, j] * out[r + 1, j]
+def _solve_fast(w: EdgeWeights, H: int, W: int, tol: float, x0: np.ndarray | None) -> tuple[np.ndarray, int]:
+    """Multigrid-preconditioned CG on the same system (see _confidence_mg); returns the
+    solution over the unseeded rows and the CG iteration count (−1: exact fallback)."""
+    C, S, E, SE, NE, b = mg.fine_stencil(w.vertical, w.horizontal, w.diag_down_right, w.diag_down_left)
+    hierarchy = mg.Hierarchy(C, S, E, SE, NE)
+    x = np.zeros_like(b) if x0 is None else np.ascontiguousarray(x0.T)
+    r = np.empty_like(b)
+    mg.apply_operator(C, S, E, SE, NE, x, r)
+    np.subtract(b, r, out=r)
+    z = hierarchy.v_cycle(r)
+    p = z.copy()
+    Ap = np.empty_like(b)
+    rz = _dot(r, z)
+    stop = tol * tol * _dot(b, b)
+    iterations = 0
+    while _dot(r, r) > stop:
+        if iterations == MAX_ITERATIONS:
+            warnings.warn(f"confidence_map: fast solver did not reach tol={tol} in {MAX_ITERATIONS} iterations; "
+                          "used the exact solve", RuntimeWarning, stacklevel=3)
+            return _solve_exact(w, H, W), -1
+        mg.apply_operator(C, S, E, SE, NE, p, Ap)
+        step = rz / _dot(p, Ap)
+        _axpy(step, p, x)
+        _axpy(-step, Ap, r)
+        z = hierarchy.v_cycle(r)
+        rz_new = _dot(r, z)
+        _xpay(z, rz_new / rz, p)  # p = z + β p
+        rz = rz_new
+        iterations += 1
+    return x.T, iterations
 
 
 @njit(cache=True)
@@ -247,40 +209,17 @@ def _dot(a, b):
 
 
 @njit(cache=True)
-def _pcg_column_lines(wv, wh, wd1, wd2, deg, b, x, tol, max_iter):
-    """Preconditioned CG on L_U x = b, in place on x; returns the iteration count."""
-    n, W = b.shape
-    r = np.empty_like(b)
-    _apply_L(x, wv, wh, wd1, wd2, deg, r)
-    for i in range(n):
-        for j in range(W):
-            r[i, j] = b[i, j] - r[i, j]
-    z = np.empty_like(b)
-    cp = np.empty_like(b)
-    inv_denom = np.empty_like(b)
-    _column_factor(wv, deg, cp, inv_denom)
-    _column_solve(r, wv, cp, inv_denom, z)
-    p = z.copy()
-    rz = _dot(r, z)
-    stop = (tol * tol) * _dot(b, b)
-    Ap = np.empty_like(b)
-    it = 0
-    while it < max_iter and _dot(r, r) > stop:
-        _apply_L(p, wv, wh, wd1, wd2, deg, Ap)
-        alpha = rz / _dot(p, Ap)
-        for i in range(n):
-            for j in range(W):
-                x[i, j] += alpha * p[i, j]
-                r[i, j] -= alpha * Ap[i, j]
-        _column_solve(r, wv, cp, inv_denom, z)
-        rz_new = _dot(r, z)
-        beta = rz_new / rz
-        for i in range(n):
-            for j in range(W):
-                p[i, j] = z[i, j] + beta * p[i, j]
-        rz = rz_new
-        it += 1
-    return it
+def _axpy(alpha, x, y):
+    for i in range(x.shape[0]):
+        for j in range(x.shape[1]):
+            y[i, j] += alpha * x[i, j]
+
+
+@njit(cache=True)
+def _xpay(x, beta, p):
+    for i in range(x.shape[0]):
+        for j in range(x.shape[1]):
+            p[i, j] = x[i, j] + beta * p[i, j]
 
 
 class CorrectionAngle(NamedTuple):
@@ -311,7 +250,7 @@ def correction_angle(confidence: np.ndarray, t_com: float = 0.5) -> CorrectionAn
         raise ValueError(f"t_com must be in (0, 1), got {t_com}")
     binary = c >= t_com
     total = binary.sum()
-    H, W = c.shape
+    W = c.shape[1]
     if total == 0:
         return CorrectionAngle(0.0, (float("nan"), float("nan")), 0.0, False)
     rows, cols = np.nonzero(binary)
