@@ -9,3 +9,5 @@ if "MUJOCO_GL" not in _os.environ and not _os.environ.get("DISPLAY"):
     _os.environ.setdefault("PYOPENGL_PLATFORM", "egl")
 
 __version__ = "0.1.0"
+
+from russ_sim import envs as _envs  # noqa: E402,F401  registers the gymnasium ids (lazy env class)

@@ -76,6 +76,9 @@ class ControlLoop:
         # row by row (benchmarks replay them open loop to time raw mj_step on the same path).
         self.ctrl_log: np.ndarray | None = None
         self._log_row = 0
+        # Optional callable(data) run before every physics step: the env moves the
+        # phantom's mocap body there, so a move is smooth at 1 kHz, not in 10 ms jumps.
+        self.before_physics_step = None
         self.reset()
 
     def reset(self) -> None:
@@ -96,6 +99,7 @@ class ControlLoop:
         qpos, qvel, ctrl = d.qpos, d.qvel, d.ctrl
         q_adr, v_adr, a_adr = self._q.start, self._v.start, int(self._a[0])
         logging = self.ctrl_log is not None
+        hook = self.before_physics_step
         for _ in range(n_control):
             if self.last is None:
                 mujoco.mj_forward(m, d)
@@ -111,6 +115,8 @@ class ControlLoop:
             ctrl[a_adr:a_adr + 7] = out.torque
             if logging:
                 self._log(d)
+            if hook is not None:
+                hook(d)
             mujoco.mj_step(m, d)
             # Between law updates: τ = c − K_q q − D_q q̇ (MuJoCo clamps ctrl to the torque limits).
             c, Kq, Dq = out.hold_constant, out.stiffness_joint, out.damping_joint
@@ -118,6 +124,8 @@ class ControlLoop:
                 hold_torque(c, Kq, Dq, qpos, qvel, ctrl, q_adr, v_adr, a_adr)
                 if logging:
                     self._log(d)
+                if hook is not None:
+                    hook(d)
                 mujoco.mj_step(m, d)
             # After mj_step, data's kinematics are those the next law update reads: share them.
             dyn.update(m, d, idx)

@@ -1,0 +1,77 @@
+"""Random rigid moves of the phantom (and its marker board) during an episode.
+
+Paper Sec. IV: the phantom with its table is moved by hand within a 110 × 140 mm
+rectangle and up to 80° about the vertical. Here each move is a planar rigid motion
+(x, y, yaw in {b}) with a minimum-jerk time profile over 1–2 s, drawn from the env's
+seeded generator; the env applies it kinematically (mocap) at every physics step.
+"""
+
+from __future__ import annotations
+
+from typing import NamedTuple
+
+import numpy as np
+
+from russ_sim.config import TaskConfig
+
+
+class PlanarPose(NamedTuple):
+    x: float  # m, {b}
+    y: float
+    yaw: float  # rad about z_b
+
+
+class PhantomMove(NamedTuple):
+    start_s: float
+    duration_s: float
+    before: PlanarPose
+    after: PlanarPose
+
+    @property
+    def end_s(self) -> float:
+        return self.start_s + self.duration_s
+
+
+def minimum_jerk(u: float) -> float:
+    """s(u) = 10u³ − 15u⁴ + 6u⁵ on [0, 1]: zero velocity and acceleration at both ends."""
+    u = min(max(u, 0.0), 1.0)
+    return u * u * u * (10.0 + u * (-15.0 + 6.0 * u))
+
+
+def sample_moves(rng: np.random.Generator, config: TaskConfig, start: PlanarPose) -> list[PhantomMove]:
+    """`config.moves` moves with start times in `move_window_s`, at least `move_min_gap_s`
+    apart; each target pose is drawn in the rectangle around the *initial* pose."""
+    moves: list[PhantomMove] = []
+    lo, hi = config.move_window_s
+    t = lo
+    pose = start
+    tx, ty = config.move_translation_m
+    max_yaw = np.radians(config.move_rotation_deg)
+    for k in range(config.moves):
+        remaining = config.moves - k - 1
+        latest = max(t, hi - remaining * config.move_min_gap_s)
+        t_start = float(rng.uniform(t, latest)) if latest > t else t
+        duration = float(rng.uniform(*config.move_duration_s))
+        after = PlanarPose(
+            start.x + float(rng.uniform(-tx / 2, tx / 2)),
+            start.y + float(rng.uniform(-ty / 2, ty / 2)),
+            start.yaw + float(rng.uniform(-max_yaw, max_yaw)),
+        )
+        moves.append(PhantomMove(t_start, duration, pose, after))
+        pose = after
+        t = t_start + max(config.move_min_gap_s, duration)
+    return moves
+
+
+def pose_at(moves: list[PhantomMove], initial: PlanarPose, t: float) -> tuple[PlanarPose, bool]:
+    """Phantom pose at sim time t, and whether it is moving then."""
+    pose = initial
+    for mv in moves:
+        if t < mv.start_s:
+            break
+        if t < mv.end_s:
+            s = minimum_jerk((t - mv.start_s) / mv.duration_s)
+            b, a = mv.before, mv.after
+            return PlanarPose(b.x + s * (a.x - b.x), b.y + s * (a.y - b.y), b.yaw + s * (a.yaw - b.yaw)), True
+        pose = mv.after
+    return pose, False

@@ -1,0 +1,324 @@
+"""ScanEnv: the twin as a Gymnasium environment.
+
+One step is one control period (default 10 ms at 100 Hz): the action is the impedance
+controller's target (probe pose + contact force); the loop runs the law and 10 physics
+steps; the phantom follows its move schedule at every physics step. Sensors render at
+their own rates, as integer divisors of the control rate (US 50 fps → every 2 steps;
+Kinect 30 fps → every 3 steps = 33.3 fps); between renders the last frame is observed.
+
+Observations are what the real system measures (images, probe pose from forward
+kinematics, wrench from joint torques, joint states). Ground truth goes to `info` only.
+"""
+
+from __future__ import annotations
+
+from typing import Any
+
+import gymnasium as gym
+import mujoco
+import numpy as np
+from gymnasium import spaces
+
+from russ_sim.config import TaskConfig, load_task, replace
+from russ_sim.control import ControlLoop, Target
+from russ_sim.control.wrench import probe_contact_wrench
+from russ_sim.envs.moves import PlanarPose, PhantomMove, pose_at, sample_moves
+from russ_sim.scene import build_model, reset_to_home
+from russ_sim.sensors import CameraConfig, RGBDCamera, UltrasoundProbe
+from russ_sim.sensors.ultrasound import UltrasoundConfig
+
+WORKSPACE_LOW = np.array([-0.2, -0.9, -0.1])  # m, {b}: a box around the table in front of the robot
+WORKSPACE_HIGH = np.array([1.2, 0.9, 1.3])
+IN_CONTACT_N = 0.5  # contact force above which the probe counts as touching
+
+
+def _quat_from_rotvec(v: np.ndarray) -> np.ndarray:
+    q = np.empty(4)
+    angle = float(np.linalg.norm(v))
+    if angle < 1e-12:
+        return np.array([1.0, 0.0, 0.0, 0.0])
+    mujoco.mju_axisAngle2Quat(q, v / angle, angle)
+    return q
+
+
+def _rotvec_from_quat(q: np.ndarray) -> np.ndarray:
+    v = np.empty(3)
+    mujoco.mju_quat2Vel(v, q, 1.0)
+    return v
+
+
+def _yaw_quat(yaw: float) -> np.ndarray:
+    return np.array([np.cos(yaw / 2), 0.0, 0.0, np.sin(yaw / 2)])
+
+
+class ScanEnv(gym.Env):
+    """The robotic ultrasound scan of the arm phantom (see the module docstring).
+
+    task: a file name in envs/ (without .yaml); config: a TaskConfig to use instead;
+    overrides: TaskConfig fields (unknown keys are refused with the valid list).
+    """
+
+    metadata = {"render_modes": ["rgb_array", "depth_array"], "render_fps": 25}
+
+    def __init__(self, task: str = "motion_aware_scan", render_mode: str | None = None,
+                 config: TaskConfig | None = None, **overrides: Any) -> None:
+        self.config = replace(config, **overrides) if config is not None else load_task(task, **overrides)
+        if render_mode is not None and render_mode not in self.metadata["render_modes"]:
+            raise ValueError(f"render_mode must be one of {self.metadata['render_modes']} or None, got {render_mode!r}")
+        self.render_mode = render_mode
+        c = self.config
+        self.model = build_model()
+        self.data = mujoco.MjData(self.model)
+        self.loop = ControlLoop(self.model, self.data, control_hz=c.control_hz)
+        self.control_dt = self.loop.control_dt
+        self._probe_site = self.model.site("probe").id
+        self._phantom_body = self.model.body("phantom").id
+        self._mocap = int(self.model.body("phantom").mocapid[0])
+        self._joint_qpos = np.array([self.model.joint(f"joint{i}").qposadr[0] for i in range(1, 8)])
+        self._joint_dof = np.array([self.model.joint(f"joint{i}").dofadr[0] for i in range(1, 8)])
+        self.camera = None
+        if c.observe_rgb or c.observe_depth:
+            self.camera = RGBDCamera(self.model, CameraConfig(
+                width=c.camera_width, height=c.camera_height, fps=c.control_hz / c.camera_every,
+                depth_noise=c.depth_noise))
+        self.ultrasound = UltrasoundProbe(self.model, UltrasoundConfig(fps=c.control_hz / c.ultrasound_every))
+        self._viewer = None
+        self.observation_space = self._make_observation_space()
+        self.action_space = self._make_action_space()
+        self._needs_reset = True
+        self._moves: list[PhantomMove] = []
+        self._initial = PlanarPose(0.0, 0.0, 0.0)
+
+    # --- spaces ---------------------------------------------------------------------
+
+    def _make_observation_space(self) -> spaces.Dict:
+        c = self.config
+        jr = self.model.jnt_range[[self.model.joint(f"joint{i}").id for i in range(1, 8)]]
+        keys: dict[str, spaces.Space] = {}
+        if c.observe_rgb:
+            keys["rgb"] = spaces.Box(0, 255, (c.camera_height, c.camera_width, 3), np.uint8)
+        if c.observe_depth:
+            keys["depth"] = spaces.Box(0.0, 10.0, (c.camera_height, c.camera_width), np.float32)
+        if c.observe_bmode:
+            u = self.ultrasound.config
+            keys["bmode"] = spaces.Box(0, 255, (u.height, u.width), np.uint8)
+        keys["probe_pose"] = spaces.Box(-2.0, 2.0, (7,), np.float64)
+        keys["wrench"] = spaces.Box(-1e4, 1e4, (6,), np.float64)
+        keys["joint_pos"] = spaces.Box(jr[:, 0] - 0.1, jr[:, 1] + 0.1, (7,), np.float64)
+        keys["joint_vel"] = spaces.Box(-20.0, 20.0, (7,), np.float64)
+        keys["time"] = spaces.Box(0.0, c.episode_s + 1.0, (1,), np.float64)  # sim time, s
+        return spaces.Dict(keys)
+
+    def _make_action_space(self) -> spaces.Box:
+        c = self.config
+        if c.action_mode == "delta":
+            # normalised increments of [position (3), rotation vector (3), force]; clipped to ±1
+            return spaces.Box(-1.0, 1.0, (7,), np.float64)
+        low = np.concatenate([WORKSPACE_LOW, [-np.pi] * 3, [0.0]])
+        high = np.concatenate([WORKSPACE_HIGH, [np.pi] * 3, [c.max_force_n]])
+        return spaces.Box(low, high, (7,), np.float64)
+
+    # --- state readers --------------------------------------------------------------
+
+    def probe_pose(self) -> np.ndarray:
+        """(7,) probe position (m) and quaternion wxyz in {b}, from the robot's kinematics."""
+        q = np.empty(4)
+        mujoco.mju_mat2Quat(q, self.data.site_xmat[self._probe_site])
+        return np.concatenate([self.data.site_xpos[self._probe_site], q])
+
+    def phantom_pose(self) -> np.ndarray:
+        """Ground truth (7,) pose of the phantom body in {b}."""
+        return np.concatenate([self.data.xpos[self._phantom_body], self.data.xquat[self._phantom_body]])
+
+    @property
+    def camera_intrinsics(self) -> np.ndarray | None:
+        """The camera's factory intrinsics (a sensor spec, not ground truth of the scene)."""
+        return None if self.camera is None else self.camera.K.copy()
+
+    # --- gym API --------------------------------------------------------------------
+
+    def reset(self, *, seed: int | None = None, options: dict | None = None):
+        super().reset(seed=seed)
+        m, d, c = self.model, self.data, self.config
+        reset_to_home(m, d)
+        pos0 = m.body_pos[self._phantom_body].copy()
+        yaw0 = 2.0 * np.arctan2(m.body_quat[self._phantom_body][3], m.body_quat[self._phantom_body][0])
+        rng = self.np_random
+        jitter = rng.uniform(-c.initial_jitter_m, c.initial_jitter_m, 2) if c.initial_jitter_m > 0 else np.zeros(2)
+        dyaw = np.radians(rng.uniform(-c.initial_jitter_deg, c.initial_jitter_deg)) if c.initial_jitter_deg > 0 else 0.0
+        self._z_phantom = float(pos0[2])
+        self._initial = PlanarPose(float(pos0[0] + jitter[0]), float(pos0[1] + jitter[1]), float(yaw0 + dyaw))
+        self._moves = sample_moves(rng, c, self._initial)
+        self._set_phantom(self._initial)
+        mujoco.mj_forward(m, d)
+        self.loop.reset()
+        self.loop.before_physics_step = self._physics_hook if self._moves else None
+        self._steps = 0
+        self._bframe = None
+        self._frame = None
+        self._terminated = False
+        self._last_progress_x = None
+        self._vessel_in_view = False
+        # hold the pose the robot is in until the first action
+        pose = self.probe_pose()
+        self._hold = Target(pose[:3].copy(), pose[3:].copy(), 0.0)
+        self._last_target = self._hold
+        self.loop.step(self._hold, 1)
+        self._steps = 1
+        self._sense(force=True)
+        self._needs_reset = False
+        obs = self._observation()
+        return obs, self._info(reward_terms={k: 0.0 for k in ("visibility", "progress", "force", "safety")})
+
+    def step(self, action):
+        if self._needs_reset:
+            raise RuntimeError("step() called before reset() or after the episode ended; call reset() first")
+        target = self._target_from_action(action)
+        self._last_target = target
+        step = self.loop.step(target, 1)
+        self._steps += 1
+        self._sense()
+        contact = float(np.linalg.norm(probe_contact_wrench(self.model, self.data)))
+        terms = self._reward_terms(contact, step.control)
+        reward = float(sum(self.config.reward_weights.get(k, 0.0) * v for k, v in terms.items()))
+        terminated = contact > self.config.safety_force_n
+        truncated = self.data.time >= self.config.episode_s - 1e-9
+        self._needs_reset = terminated or truncated
+        info = self._info(reward_terms=terms, contact=contact)
+        info["safety_stop"] = bool(terminated)
+        return self._observation(), reward, bool(terminated), bool(truncated), info
+
+    # --- internals ------------------------------------------------------------------
+
+    def _set_phantom(self, pose: PlanarPose) -> None:
+        self.data.mocap_pos[self._mocap] = (pose.x, pose.y, self._z_phantom)
+        self.data.mocap_quat[self._mocap] = _yaw_quat(pose.yaw)
+
+    def _physics_hook(self, d: mujoco.MjData) -> None:
+        pose, _ = pose_at(self._moves, self._initial, d.time + self.model.opt.timestep)
+        self._set_phantom(pose)
+
+    def phantom_moving(self) -> bool:
+        return pose_at(self._moves, self._initial, self.data.time)[1]
+
+    def _target_from_action(self, action) -> Target:
+        a = np.asarray(action, dtype=np.float64).reshape(-1)
+        if a.shape != (7,):
+            raise ValueError(f"action must have 7 numbers [x, y, z, rx, ry, rz, force], got shape {np.shape(action)}")
+        if not np.all(np.isfinite(a)):
+            raise ValueError(f"action contains NaN or inf: {a}")
+        c = self.config
+        if c.action_mode == "delta":
+            a = np.clip(a, -1.0, 1.0)  # the delta space documents clipping
+            prev = self._last_target
+            pos = prev.position + c.delta_translation_m * a[:3]
+            dq = _quat_from_rotvec(c.delta_rotation_rad * a[3:6])
+            quat = np.empty(4)
+            mujoco.mju_mulQuat(quat, dq, prev.quat)
+            force = float(np.clip(prev.force + c.delta_force_n * a[6], 0.0, c.max_force_n))
+            pos = np.clip(pos, WORKSPACE_LOW, WORKSPACE_HIGH)
+            return Target(pos, quat, force)
+        if not self.action_space.contains(a):
+            low, high = self.action_space.low, self.action_space.high
+            bad = [i for i in range(7) if not low[i] <= a[i] <= high[i]]
+            raise ValueError(f"action outside the action space at index {bad}: {a[bad]} not in "
+                             f"[{low[bad]}, {high[bad]}] (position m in {{b}}, rotation vector rad, force N)")
+        return Target(a[:3].copy(), _quat_from_rotvec(a[3:6]), float(a[6]))
+
+    def _sense(self, force: bool = False) -> None:
+        c = self.config
+        if self.camera is not None and (force or self._steps % c.camera_every == 0):
+            self._frame = self.camera.capture(self.data, self.np_random)
+        if force or self._steps % c.ultrasound_every == 0:
+            self._bframe = self.ultrasound.render(self.data)
+            m = self._bframe.vessel_mask
+            cols = np.nonzero(m.any(axis=0))[0]
+            rows = np.nonzero(m.any(axis=1))[0]
+            self._vessel_in_view = bool(
+                cols.size and cols[0] > 2 and cols[-1] < m.shape[1] - 3 and rows[-1] < m.shape[0] - 3
+                and self._bframe.coupled[cols].all())
+
+    def _observation(self) -> dict:
+        c = self.config
+        obs: dict[str, np.ndarray] = {}
+        # copies: a caller may keep (or write into) what it was given
+        if c.observe_rgb:
+            obs["rgb"] = self._frame.rgb.copy()
+        if c.observe_depth:
+            obs["depth"] = self._frame.depth.copy()
+        if c.observe_bmode:
+            obs["bmode"] = self._bframe.image.copy()
+        obs["probe_pose"] = self.probe_pose()
+        obs["wrench"] = self.loop.last.wrench.wrench_probe.copy()
+        obs["joint_pos"] = self.data.qpos[self._joint_qpos].copy()
+        obs["joint_vel"] = self.data.qvel[self._joint_dof].copy()
+        obs["time"] = np.array([self.data.time])
+        return obs
+
+    def _phantom_x(self) -> float:
+        """Ground truth: the probe's coordinate along the arm axis (phantom x), m."""
+        R = self.data.xmat[self._phantom_body].reshape(3, 3)
+        return float(R[:, 0] @ (self.data.site_xpos[self._probe_site] - self.data.xpos[self._phantom_body]))
+
+    def _reward_terms(self, contact: float, control) -> dict:
+        c = self.config
+        touching = contact > IN_CONTACT_N
+        x = self._phantom_x()
+        progress = 0.0
+        if self._last_progress_x is not None and touching and self._vessel_in_view:
+            progress = x - self._last_progress_x
+        self._last_progress_x = x
+        force = (1.0 - min(1.0, abs(contact - c.target_force_n) / c.target_force_n)) if touching else 0.0
+        unsafe = contact > c.safety_force_n or control.joint_limit_active or control.clipped_torque
+        return {"visibility": float(self._vessel_in_view and touching), "progress": float(progress),
+                "force": float(force), "safety": -1.0 if unsafe else 0.0}
+
+    def _info(self, reward_terms: dict, contact: float | None = None) -> dict:
+        if contact is None:
+            contact = float(np.linalg.norm(probe_contact_wrench(self.model, self.data)))
+        started = sum(1 for mv in self._moves if self.data.time >= mv.start_s)
+        return {
+            "phantom_pose": self.phantom_pose(),
+            "phantom_moving": self.phantom_moving(),
+            "moves_applied": started,
+            "contact_force": contact,
+            "vessel_in_view": self._vessel_in_view,
+            "vessel_mask": self._bframe.vessel_mask.copy(),
+            "coupled": self._bframe.coupled.copy(),
+            "reward_terms": dict(reward_terms),
+            "sim_time": float(self.data.time),
+        }
+
+    # --- rendering ------------------------------------------------------------------
+
+    def render(self):
+        if self.render_mode is None:
+            gym.logger.warn("render() called with render_mode=None; pass render_mode='rgb_array' or 'depth_array'")
+            return None
+        if self.render_mode == "depth_array":
+            return None if self._frame is None else self._frame.depth.copy()
+        from russ_sim.scene.render import make_renderer
+
+        if self._viewer is None:
+            self._viewer = make_renderer(self.model, 480, 640)
+            self._view_cam = mujoco.MjvCamera()
+            self._view_cam.lookat[:] = (0.45, 0.0, 0.15)
+            self._view_cam.distance, self._view_cam.azimuth, self._view_cam.elevation = 1.5, 200.0, -25.0
+        self._viewer.update_scene(self.data, self._view_cam)
+        img = self._viewer.render().copy()
+        if self._bframe is not None:  # B-mode inset, top-right, 1/3 of the view's height
+            import cv2
+
+            h = img.shape[0] // 3
+            w = int(round(h * self._bframe.image.shape[1] / self._bframe.image.shape[0]))
+            inset = cv2.resize(self._bframe.image, (w, h), interpolation=cv2.INTER_AREA)
+            img[4:4 + h, -w - 4:-4] = inset[..., None]
+        return img
+
+    def close(self) -> None:
+        if self._viewer is not None:
+            self._viewer.close()
+            self._viewer = None
+        if self.camera is not None:
+            self.camera.close()
+            self.camera = None
