@@ -25,11 +25,21 @@ def skin_scene():
 
 
 def _arm_cloud_distances(m, d, frame, skin_scene):
+    """Distance of each arm depth point to the skin mesh, and to the FIRST skin surface on
+    the camera ray through it (a point on the far wall, seen through a culled near wall,
+    is on the mesh but not where the camera looks)."""
     arm = frame.segmentation == SEG_CLASSES["arm"]
     pts_b = apply(camera_pose(m, d), depth_to_points(frame.depth, frame.K, arm))
     bid = m.body("phantom").id
-    pts_ph = apply(invert(make_transform(d.xmat[bid].reshape(3, 3), d.xpos[bid])), pts_b)
-    return skin_scene.compute_distance(o3d.core.Tensor(pts_ph.astype(np.float32))).numpy()
+    T_ph_b = invert(make_transform(d.xmat[bid].reshape(3, 3), d.xpos[bid]))
+    pts_ph = apply(T_ph_b, pts_b)
+    origin = apply(T_ph_b, camera_pose(m, d)[:3, 3][None])[0]
+    ray = pts_ph - origin
+    rng_true = np.linalg.norm(ray, axis=1)
+    rays = np.hstack([np.broadcast_to(origin, ray.shape), ray / rng_true[:, None]]).astype(np.float32)
+    first = skin_scene.cast_rays(o3d.core.Tensor(rays))["t_hit"].numpy()
+    on_mesh = skin_scene.compute_distance(o3d.core.Tensor(pts_ph.astype(np.float32))).numpy()
+    return on_mesh, np.abs(first - rng_true)
 
 
 @pytest.mark.parametrize("noise, bound", [(False, 0.5e-3), (True, 2e-3)])
@@ -37,10 +47,11 @@ def test_phantom_cloud_lies_on_the_skin(scene, skin_scene, noise, bound):
     m, d = scene
     cam = RGBDCamera(m, CameraConfig(depth_noise=noise))
     frame = cam.capture(d, np.random.default_rng(0), segmentation=True)
-    dist = _arm_cloud_distances(m, d, frame, skin_scene)
+    dist, along_ray = _arm_cloud_distances(m, d, frame, skin_scene)
     cam.close()
     assert len(dist) > 1000
     assert np.median(dist) < bound
+    assert np.median(along_ray) < 2 * bound  # the visible (near) surface, not the far wall
 
 
 def test_same_seed_same_frame(scene):

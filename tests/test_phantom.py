@@ -139,3 +139,16 @@ def test_regeneration_is_byte_identical(tmp_path):
     for name, digest in digests.items():
         committed = hashlib.sha256((paths.PHANTOM_DIR / name).read_bytes()).hexdigest()
         assert digest == committed, f"{name} differs from the committed file: rerun scripts/generate_phantom.py"
+
+
+def test_skin_mesh_is_closed_and_wound_outward():
+    """Renderers cull back faces: an inward skin shows the camera the far wall's inside."""
+    import trimesh
+
+    from russ_sim.phantom.files import skin_mesh_path
+
+    mesh = trimesh.load(skin_mesh_path(), process=False)
+    assert mesh.is_watertight and mesh.is_winding_consistent
+    assert mesh.volume > 0  # positive signed volume: normals point out
+    top = np.argmax(mesh.triangles_center[:, 2])
+    assert mesh.face_normals[top, 2] > 0.9

@@ -62,8 +62,10 @@ def skin_mesh(ph: ArmPhantom) -> tuple[np.ndarray, np.ndarray]:
     b = idx[1:, :]
     c = np.roll(idx[1:, :], -1, axis=1)
     d = np.roll(idx[:-1, :], -1, axis=1)
-    faces.append(np.stack([a, b, c], -1).reshape(-1, 3))
-    faces.append(np.stack([a, c, d], -1).reshape(-1, 3))
+    # Wound outward (counter-clockwise seen from outside): renderers cull back faces, and
+    # an inward skin shows the camera the inside of the far wall instead of the arm.
+    faces.append(np.stack([a, c, b], -1).reshape(-1, 3))
+    faces.append(np.stack([a, d, c], -1).reshape(-1, 3))
     # End caps: fan around the ring centroid.
     centers = []
     for k, ring in ((0, idx[0]), (1, idx[-1])):
