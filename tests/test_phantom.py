@@ -147,7 +147,7 @@ def test_skin_mesh_is_closed_and_wound_outward():
 
     from russ_sim.phantom.files import skin_mesh_path
 
-    mesh = trimesh.load(skin_mesh_path(), process=False)
+    mesh = trimesh.load(skin_mesh_path())  # STL stores triangles: merge the shared vertices
     assert mesh.is_watertight and mesh.is_winding_consistent
     assert mesh.volume > 0  # positive signed volume: normals point out
     top = np.argmax(mesh.triangles_center[:, 2])
