@@ -13,6 +13,7 @@ import yaml
 from russ_sim.paths import ENVS_DIR
 
 ACTION_MODES = ("absolute", "delta")
+MASK_BACKENDS = ("learned", "threshold", "oracle")
 MOVE_CASES = (1, 2)  # paper Sec. IV: 1 = robot leaves the camera view, 2 = robot stays in contact
 
 
@@ -31,6 +32,7 @@ class TaskConfig:
     move_case: int = 1
     initial_jitter_m: float = 0.0  # uniform ± of the phantom's start position (x, y)
     initial_jitter_deg: float = 0.0
+    start_parked: bool = True  # robot starts leaned back out of the camera's view (else at `home`)
     # --- rates (the real system: robot 100 Hz, US 50 fps, Kinect 30 fps)
     control_hz: float = 100.0  # one env step = one control period
     ultrasound_fps: float = 50.0  # rendered every round(control_hz / fps) steps
@@ -42,6 +44,12 @@ class TaskConfig:
     observe_rgb: bool = True
     observe_depth: bool = True
     observe_bmode: bool = True
+    # A full-resolution colour+depth still (Kinect 4:3 mode) every `still_every_s`, in
+    # info["camera_still"]: the ArUco marker needs ~30 px, which 512×384 does not give,
+    # and 1536×1152 is too big to copy into every step's observation. 0 disables it.
+    still_width: int = 1536
+    still_every_s: float = 1.0
+    ground_truth_masks: bool = False  # info["arm_mask"/"robot_mask"] on camera frames (oracle ablation, labels)
     # --- action
     action_mode: str = "absolute"
     max_force_n: float = 20.0  # upper bound of the desired-force action
@@ -57,15 +65,19 @@ class TaskConfig:
         "visibility": 0.01, "progress": 10.0, "force": 0.01, "safety": 1.0})
     # --- policy (the paper's pipeline; switches for ablations)
     scan_speed_m_s: float = 0.012
+    sweep_start_m: float = 0.0  # scan from this arc length of the planned path …
+    sweep_length_m: float = 0.0  # … for this long (0: to the end of the path)
     scan_force_n: float = 5.0
     confidence_correction: bool = True
     confidence_every_s: float = 0.5  # confidence map / Eq. 4 rate while scanning
     correction_threshold_deg: float = 3.0  # |θ_c| below this is left alone
     n_update: int = 5  # N_up, poses Eq. 5 spreads a correction over
+    max_correction_deg: float = 10.0  # one θ_c is clipped to this (ours: the paper shows ~10°)
+    max_roll_deg: float = 15.0  # the accumulated in-plane correction of any pose stays within this
     dice_threshold: float = 0.95  # T_dice, Eq. 6
-    dice_lag_frames: int = 3  # j in Eq. 6 (camera frames)
+    dice_lag_frames: int = 6  # j in Eq. 6 (camera frames; 0.18 s at 33 fps)
     resume_threshold_m: float = 0.01  # e_mc < 1 cm → resume (Eq. 7)
-    oracle_mask: bool = False  # ablation: ground-truth arm mask instead of the network
+    mask_backend: str = "learned"  # arm mask: "learned" (UNet-VGG16), "threshold" (colour/depth baseline), "oracle" (GT)
     oracle_transform: bool = False  # ablation: true T_mc instead of registration
     fine_adjustment: bool = True  # Eq. 8–9 when stitching
 
@@ -94,6 +106,8 @@ class TaskConfig:
             raise ValueError(f"move_case must be one of {MOVE_CASES} (1: robot out of view, 2: in contact), got {self.move_case!r}")
         if self.action_mode not in ACTION_MODES:
             raise ValueError(f"action_mode must be one of {ACTION_MODES}, got {self.action_mode!r}")
+        if self.sweep_start_m < 0 or self.sweep_length_m < 0:
+            raise ValueError(f"sweep_start_m and sweep_length_m must be >= 0, got {self.sweep_start_m}, {self.sweep_length_m}")
         positive("control_hz", "ultrasound_fps", "camera_fps", "max_force_n", "delta_translation_m",
                  "delta_rotation_rad", "delta_force_n", "episode_s", "safety_force_n", "scan_speed_m_s",
                  "confidence_every_s", "resume_threshold_m", "move_min_gap_s")
@@ -102,6 +116,14 @@ class TaskConfig:
                 raise ValueError(f"{n} ({getattr(self, n)}) cannot exceed control_hz ({self.control_hz})")
         if not (isinstance(self.camera_width, int) and isinstance(self.camera_height, int)):
             raise ValueError("camera_width and camera_height must be integers")
+        if not (isinstance(self.still_width, int) and self.still_width % 4 == 0 and 0 < self.still_width <= 2048):
+            raise ValueError(f"still_width must be a multiple of 4 in (0, 2048] (4:3 still), got {self.still_width!r}")
+        if self.still_every_s < 0:
+            raise ValueError(f"still_every_s must be >= 0 (0 = no stills), got {self.still_every_s}")
+        if self.mask_backend not in MASK_BACKENDS:
+            raise ValueError(f"mask_backend must be one of {MASK_BACKENDS}, got {self.mask_backend!r}")
+        if self.mask_backend == "oracle" and not self.ground_truth_masks:
+            object.__setattr__(self, "ground_truth_masks", True)  # the oracle reads them
         if not 0 <= self.scan_force_n <= self.max_force_n:
             raise ValueError(f"scan_force_n must be in [0, max_force_n={self.max_force_n}], got {self.scan_force_n}")
         if not 0 < self.dice_threshold < 1:
@@ -121,6 +143,11 @@ class TaskConfig:
     @property
     def camera_every(self) -> int:
         return max(1, round(self.control_hz / self.camera_fps))
+
+    @property
+    def still_every(self) -> int:
+        """Steps between full-resolution stills (0: none)."""
+        return 0 if self.still_every_s == 0 else max(1, round(self.still_every_s * self.control_hz))
 
 
 FIELD_NAMES = tuple(f.name for f in fields(TaskConfig))

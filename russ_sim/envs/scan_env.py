@@ -23,12 +23,12 @@ from russ_sim.config import TaskConfig, load_task, replace
 from russ_sim.control import ControlLoop, Target
 from russ_sim.control.wrench import probe_contact_wrench
 from russ_sim.envs.moves import PlanarPose, PhantomMove, pose_at, sample_moves
-from russ_sim.scene import build_model, reset_to_home
+from russ_sim.scene import build_model, park_robot, reset_to_home
 from russ_sim.sensors import CameraConfig, RGBDCamera, UltrasoundProbe
 from russ_sim.sensors.ultrasound import UltrasoundConfig
 
-WORKSPACE_LOW = np.array([-0.2, -0.9, -0.1])  # m, {b}: a box around the table in front of the robot
-WORKSPACE_HIGH = np.array([1.2, 0.9, 1.3])
+WORKSPACE_LOW = np.array([-1.2, -1.2, -0.2])  # m, {b}: the reach of the arm (0.82 m + tool) and a margin
+WORKSPACE_HIGH = np.array([1.2, 1.2, 1.5])
 IN_CONTACT_N = 0.5  # contact force above which the probe counts as touching
 
 
@@ -73,6 +73,7 @@ class ScanEnv(gym.Env):
         self.control_dt = self.loop.control_dt
         self._probe_site = self.model.site("probe").id
         self._phantom_body = self.model.body("phantom").id
+        self._aruco = self.model.body("aruco").id
         self._mocap = int(self.model.body("phantom").mocapid[0])
         self._joint_qpos = np.array([self.model.joint(f"joint{i}").qposadr[0] for i in range(1, 8)])
         self._joint_dof = np.array([self.model.joint(f"joint{i}").dofadr[0] for i in range(1, 8)])
@@ -81,6 +82,10 @@ class ScanEnv(gym.Env):
             self.camera = RGBDCamera(self.model, CameraConfig(
                 width=c.camera_width, height=c.camera_height, fps=c.control_hz / c.camera_every,
                 depth_noise=c.depth_noise))
+        self.still_camera = None
+        if c.still_every:
+            self.still_camera = RGBDCamera(self.model, CameraConfig(
+                width=c.still_width, height=c.still_width * 3 // 4, depth_noise=c.depth_noise))
         self.ultrasound = UltrasoundProbe(self.model, UltrasoundConfig(fps=c.control_hz / c.ultrasound_every))
         self._viewer = None
         self.observation_space = self._make_observation_space()
@@ -141,6 +146,8 @@ class ScanEnv(gym.Env):
         super().reset(seed=seed)
         m, d, c = self.model, self.data, self.config
         reset_to_home(m, d)
+        if c.start_parked:
+            park_robot(m, d)
         pos0 = m.body_pos[self._phantom_body].copy()
         yaw0 = 2.0 * np.arctan2(m.body_quat[self._phantom_body][3], m.body_quat[self._phantom_body][0])
         rng = self.np_random
@@ -156,7 +163,8 @@ class ScanEnv(gym.Env):
         self._steps = 0
         self._bframe = None
         self._frame = None
-        self._terminated = False
+        self._still = None
+        self._masks = None
         self._last_progress_x = None
         self._vessel_in_view = False
         # hold the pose the robot is in until the first action
@@ -227,8 +235,16 @@ class ScanEnv(gym.Env):
 
     def _sense(self, force: bool = False) -> None:
         c = self.config
+        self._still = None
         if self.camera is not None and (force or self._steps % c.camera_every == 0):
-            self._frame = self.camera.capture(self.data, self.np_random)
+            self._frame = self.camera.capture(self.data, self.np_random, segmentation=c.ground_truth_masks)
+            if c.ground_truth_masks:
+                from russ_sim.sensors.camera import SEG_CLASSES
+
+                seg = self._frame.segmentation
+                self._masks = (seg == SEG_CLASSES["arm"], seg == SEG_CLASSES["robot"])
+        if self.still_camera is not None and (force or self._steps % c.still_every == 0):
+            self._still = self.still_camera.capture(self.data, self.np_random)
         if force or self._steps % c.ultrasound_every == 0:
             self._bframe = self.ultrasound.render(self.data)
             m = self._bframe.vessel_mask
@@ -277,7 +293,7 @@ class ScanEnv(gym.Env):
         if contact is None:
             contact = float(np.linalg.norm(probe_contact_wrench(self.model, self.data)))
         started = sum(1 for mv in self._moves if self.data.time >= mv.start_s)
-        return {
+        out = {
             "phantom_pose": self.phantom_pose(),
             "phantom_moving": self.phantom_moving(),
             "moves_applied": started,
@@ -287,7 +303,13 @@ class ScanEnv(gym.Env):
             "coupled": self._bframe.coupled.copy(),
             "reward_terms": dict(reward_terms),
             "sim_time": float(self.data.time),
+            "marker_position": self.data.xpos[self._aruco].copy(),
         }
+        if self._still is not None:  # sensor data, not ground truth (see TaskConfig.still_every_s)
+            out["camera_still"] = self._still
+        if self._masks is not None:
+            out["arm_mask"], out["robot_mask"] = self._masks[0].copy(), self._masks[1].copy()
+        return out
 
     # --- rendering ------------------------------------------------------------------
 
@@ -319,6 +341,7 @@ class ScanEnv(gym.Env):
         if self._viewer is not None:
             self._viewer.close()
             self._viewer = None
-        if self.camera is not None:
-            self.camera.close()
-            self.camera = None
+        for cam in (self.camera, self.still_camera):
+            if cam is not None:
+                cam.close()
+        self.camera = self.still_camera = None

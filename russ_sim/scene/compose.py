@@ -97,3 +97,17 @@ def reset_to_home(model: mujoco.MjModel, data: mujoco.MjData) -> None:
     phantom at its mount pose; forward kinematics done."""
     mujoco.mj_resetDataKeyframe(model, data, model.key("home").id)
     mujoco.mj_forward(model, data)
+
+
+# Where a scan starts and where case 1 retracts to: the `home` posture turned by joint 1
+# to the robot's left, out of the camera's line of sight to the table (no robot pixel in
+# the arm's bounding box at 512×384; the arm must be seen whole for the registration).
+PARK_JOINT1 = np.pi / 2
+
+
+def park_robot(model: mujoco.MjModel, data: mujoco.MjData) -> None:
+    """From `home` (call reset_to_home first): joint 1 at PARK_JOINT1, at rest; forward
+    kinematics done."""
+    data.qpos[model.jnt_qposadr[model.joint("joint1").id]] = PARK_JOINT1
+    data.qvel[:] = 0.0
+    mujoco.mj_forward(model, data)

@@ -1,0 +1,529 @@
+"""MotionAwarePolicy: the paper's workflow as a state machine over observations.
+
+    register CT→camera → plan → approach → scan with force (+ confidence correction, Eq. 4–5)
+      → Dice monitor (Eq. 6) → stop (case 1: retract out of view; case 2: stay, no force)
+      → wait until the arm is still → re-register (T_mc) → e_mc check (Eq. 7, < 1 cm)
+      → back to the break point → scan on … → finish (retract)
+
+It reads only observations, the CT template (assets), the camera's intrinsics and the
+hand–eye estimate it is given. Ablation switches (TaskConfig): `confidence_correction`,
+`mask_backend="oracle"` and `oracle_transform` (these two read ground truth from `info`, and only
+then), `fine_adjustment`. Every event is logged with its sim time.
+"""
+
+from __future__ import annotations
+
+from enum import Enum
+from typing import NamedTuple
+
+import mujoco
+import numpy as np
+
+from russ_sim.compounding import TrackedFrame, fine_adjustment, registration_poses, vessel_centroid_px
+from russ_sim.config import TaskConfig
+from russ_sim.sensors.confidence import confidence_map, correction_angle
+from russ_sim.transforms import invert, make_transform
+
+HOVER_M = 0.03  # approach / leave the skin along the normal from this far out
+TRAVEL_SPEED_M_S = 0.2  # free-space moves of the probe
+TRAVEL_SPEED_RAD_S = 0.8
+CONTACT_N = 1.0  # estimated force above which the probe is on the skin
+SETTLE_S = 0.5  # dwell before the scan starts moving
+STILL_S = 1.0  # the arm must look still for this long before re-registration
+FRAME_STEP_M = 0.0005  # tracked frames kept every 0.5 mm of probe travel
+FRAME_STRIDE = 2  # tracked images kept at 0.2 mm per pixel
+JUNCTION_CENTROIDS = 5  # frames each side of a junction whose vessel centroids Eq. 9 uses
+MARKER_WAIT_S = 3.0  # longest wait for a full-resolution still to read the marker
+
+
+class Phase(Enum):
+    REGISTER = "register"
+    APPROACH = "approach"
+    DESCEND = "descend"
+    SCAN = "scan"
+    STOPPED = "stopped"
+    RETRACT = "retract"
+    WAIT_STILL = "wait_still"
+    REREGISTER = "reregister"
+    RETURN = "return"
+    FINISH = "finish"
+    DONE = "done"
+
+
+class Event(NamedTuple):
+    time: float
+    kind: str
+    detail: dict
+
+
+def _quat(R: np.ndarray) -> np.ndarray:
+    q = np.empty(4)
+    mujoco.mju_mat2Quat(q, np.ascontiguousarray(R).ravel())
+    return q
+
+
+def _mat(q: np.ndarray) -> np.ndarray:
+    R = np.empty(9)
+    mujoco.mju_quat2Mat(R, np.asarray(q, float))
+    return R.reshape(3, 3)
+
+
+def _rotvec(R: np.ndarray) -> np.ndarray:
+    v = np.empty(3)
+    mujoco.mju_quat2Vel(v, _quat(R), 1.0)
+    return v
+
+
+def _rot_x(a: float) -> np.ndarray:
+    c, s = np.cos(a), np.sin(a)
+    return np.array([[1.0, 0, 0], [0, c, -s], [0, s, c]])
+
+
+def _slerp_R(Ra: np.ndarray, Rb: np.ndarray, u: float) -> np.ndarray:
+    dR = Ra.T @ Rb
+    v = _rotvec(dR)
+    ang = np.linalg.norm(v)
+    if ang < 1e-12:
+        return Ra.copy()
+    q = np.empty(4)
+    mujoco.mju_axisAngle2Quat(q, v / ang, u * ang)
+    return Ra @ _mat(q)
+
+
+class Segment:
+    """A straight free-space move of the probe target at bounded speed."""
+
+    def __init__(self, p0, R0, p1, R1, t0):
+        self.p0, self.R0, self.p1, self.R1, self.t0 = p0, R0, p1, R1, t0
+        ang = np.linalg.norm(_rotvec(R0.T @ R1))
+        self.duration = max(np.linalg.norm(p1 - p0) / TRAVEL_SPEED_M_S, ang / TRAVEL_SPEED_RAD_S, 0.05)
+
+    def at(self, t):
+        u = min(max((t - self.t0) / self.duration, 0.0), 1.0)
+        u = u * u * (3 - 2 * u)  # smoothstep: no velocity jump at either end
+        return self.p0 + u * (self.p1 - self.p0), _slerp_R(self.R0, self.R1, u), u >= 1.0
+
+
+class MotionAwarePolicy:
+    """Callable policy: `act(obs, info=None) -> action` (absolute mode of ScanEnv).
+
+    K: camera intrinsics; T_base_camera: the hand–eye estimate; segmenter: callable RGB →
+    arm mask with `masks()` (perception backends); vessel_segmenter: B-mode → vessel mask
+    (for the stitching centroids and the volume; None: frames carry no vessel mask).
+    """
+
+    def __init__(self, config: TaskConfig, K: np.ndarray, T_base_camera: np.ndarray, segmenter,
+                 vessel_segmenter=None, control_dt: float = 0.01) -> None:
+        from russ_sim.perception import MotionTrigger, MotionTriggerConfig
+        from russ_sim.registration import artery_template, skin_template
+
+        self.config = config
+        self.K = np.asarray(K, float)
+        self.T_base_camera = np.asarray(T_base_camera, float)
+        self.segmenter = segmenter
+        self.vessel_segmenter = vessel_segmenter
+        self.dt = control_dt
+        self.skin_template = skin_template()
+        self.artery_template = artery_template()
+        self._trigger_config = MotionTriggerConfig(lag_frames=config.dice_lag_frames, threshold=config.dice_threshold)
+        self.trigger = MotionTrigger(segmenter, self._trigger_config)
+        self.reset()
+
+    # --- bookkeeping ----------------------------------------------------------------
+
+    def reset(self) -> None:
+        self.phase = Phase.REGISTER
+        self.events: list[Event] = []
+        self.frames: list[TrackedFrame] = []
+        self.frame_s: list[float] = []  # arc length of the plan at each tracked frame
+        self.sweep = 0
+        self.trajectory = None
+        self.roll = None  # per-pose in-plane corrections (rad), Eq. 5
+        self.s = 0.0  # arc length along the trajectory (m)
+        self.T_base_ct = None
+        self.T_mc_list: list[np.ndarray] = []
+        self.marker_before = None
+        self.e_mc_list: list[float] = []
+        self.resumed: list[bool] = []
+        self.corrections = 0
+        self.dice_log: list[tuple[float, float]] = []
+        self.sweep_complete = False
+        self._segment: Segment | None = None
+        self._target = None  # (p, R, force)
+        self._home = None
+        self._last_conf_t = -1e9
+        self._phase_t = 0.0
+        self._still_since = None
+        self._last_frame_pos = None
+        self._last_cloud = None
+        self.planned_length = 0.0
+        self.failure: str | None = None
+        self._pending_T_mc = None
+        self.trigger.reset()
+
+    def log(self, t: float, kind: str, **detail) -> None:
+        self.events.append(Event(float(t), kind, detail))
+
+    def _enter(self, phase: Phase, t: float, **detail) -> None:
+        self.phase = phase
+        self._phase_t = t
+        self.log(t, phase.value, **detail)
+
+    @property
+    def done(self) -> bool:
+        return self.phase is Phase.DONE
+
+    # --- sensing helpers -------------------------------------------------------------
+
+    def _step_index(self, t: float) -> int:
+        return int(round(t / self.dt))
+
+    def _new_camera_frame(self, t: float) -> bool:
+        return self._step_index(t) % self.config.camera_every == 0
+
+    def _new_us_frame(self, t: float) -> bool:
+        return self._step_index(t) % self.config.ultrasound_every == 0
+
+    def _arm_masks(self, obs, info):
+        if self.config.mask_backend == "oracle":
+            if info is None or "arm_mask" not in info:
+                raise ValueError("mask_backend 'oracle' needs info['arm_mask'] (ground truth) from the env")
+            return info["arm_mask"], info.get("robot_mask")
+        m = self.segmenter.masks(obs["rgb"]) if hasattr(self.segmenter, "masks") else (self.segmenter(obs["rgb"]), None)
+        return m[0], m[1]
+
+    def _cloud(self, obs, info):
+        from russ_sim.registration import camera_cloud
+
+        arm, _ = self._arm_masks(obs, info)
+        return camera_cloud(obs["depth"], self.K, np.asarray(arm, bool), self.T_base_camera)
+
+    def _marker(self, still, t):
+        """P_ar in {b} from a full-resolution still, None if the marker is not visible."""
+        from russ_sim.registration import detect_marker
+
+        try:
+            return detect_marker(still.rgb, still.depth, still.K, self.T_base_camera).position_base
+        except ValueError as exc:
+            self.log(t, "marker_not_found", reason=str(exc)[:120])
+            return None
+
+    # --- trajectory ------------------------------------------------------------------
+
+    def _plan(self, T_base_ct: np.ndarray) -> None:
+        from russ_sim.planning import plan_trajectory
+
+        R, t = T_base_ct[:3, :3], T_base_ct[:3, 3]
+        art = self.artery_template.points @ R.T + t
+        skin = self.skin_template.points @ R.T + t
+        normals = None if self.skin_template.normals is None else self.skin_template.normals @ R.T
+        tr = plan_trajectory(art, skin, normals)
+        c = self.config
+        end = c.sweep_start_m + c.sweep_length_m if c.sweep_length_m > 0 else np.inf
+        keep = (tr.arc_length >= c.sweep_start_m - 1e-9) & (tr.arc_length <= end + 1e-9)
+        if keep.sum() < 2:
+            raise ValueError(f"sweep_start_m={c.sweep_start_m} / sweep_length_m={c.sweep_length_m} leave no path "
+                             f"(planned length {tr.arc_length[-1]:.3f} m)")
+        tr = type(tr)(tr.positions[keep], tr.rotations[keep], tr.normals[keep], tr.arc_length[keep] - tr.arc_length[keep][0])
+        self.trajectory = tr
+        self.roll = np.zeros(len(self.trajectory.positions))
+        self.planned_length = float(self.trajectory.arc_length[-1])
+
+    def _pose_at(self, s: float) -> tuple[np.ndarray, np.ndarray, int]:
+        """Interpolated (position, rotation incl. the Eq. 5 rolls, index) at arc length s."""
+        tr = self.trajectory
+        s = float(np.clip(s, 0.0, tr.arc_length[-1]))
+        i = int(np.clip(np.searchsorted(tr.arc_length, s, side="right") - 1, 0, len(tr.arc_length) - 2))
+        u = (s - tr.arc_length[i]) / max(tr.arc_length[i + 1] - tr.arc_length[i], 1e-12)
+        p = (1 - u) * tr.positions[i] + u * tr.positions[i + 1]
+        Ra = tr.rotations[i] @ _rot_x(self.roll[i])
+        Rb = tr.rotations[i + 1] @ _rot_x(self.roll[i + 1])
+        return p, _slerp_R(Ra, Rb, u), i
+
+    def _apply_correction(self, theta: float, index: int) -> None:
+        """Eq. 5: spread θ_c over the next N_up poses, η_i = d²_{N_up−i+1} / Σ d²_j, d_j
+        the path distance to the j-th next pose (ours), sign per correction_angle."""
+        n = min(self.config.n_update, len(self.roll) - 1 - index)
+        if n <= 0:
+            return
+        idx = np.arange(index + 1, index + 1 + n)
+        d = self.trajectory.arc_length[idx] - self.s
+        d2 = np.maximum(d, 1e-6) ** 2
+        eta = d2[::-1] / d2.sum()  # pose i gets d²_{N_up−i+1}: the nearest the largest share
+        lim = np.radians(self.config.max_roll_deg)
+        self.roll[idx] = np.clip(self.roll[idx] + eta * theta, -lim, lim)
+
+    # --- the state machine -----------------------------------------------------------
+
+    def act(self, obs: dict, info: dict | None = None) -> np.ndarray:
+        t = float(obs["time"][0])
+        pose = obs["probe_pose"]
+        p_now, R_now = pose[:3], _mat(pose[3:])
+        if self._home is None:
+            self._home = (p_now.copy(), R_now.copy())
+            self._target = (p_now.copy(), R_now.copy(), 0.0)
+        force_est = max(0.0, -float(obs["wrench"][2]))
+        ph = self.phase
+        c = self.config
+
+        still = None if info is None else info.get("camera_still")
+        if ph is Phase.REGISTER:
+            if self.T_base_ct is None and self._new_camera_frame(t) and t > 0.1:
+                self._register_initial(obs, info, t)
+            elif self.T_base_ct is not None and still is not None:
+                self.marker_before = self._marker(still, t)
+                self._start_approach(t)
+            elif self.T_base_ct is not None and t - self._phase_t > MARKER_WAIT_S:
+                self.log(t, "no_still", reason="no full-resolution still for the marker; e_mc unavailable")
+                self._start_approach(t)
+        elif ph is Phase.APPROACH:
+            p, R, arrived = self._segment.at(t)
+            self._target = (p, R, 0.0)
+            if arrived:
+                self._enter(Phase.DESCEND, t)
+        elif ph is Phase.DESCEND:
+            p0, R0, _ = self._pose_at(self.s)
+            self._target = (p0, R0, c.scan_force_n)
+            if force_est > CONTACT_N and t - self._phase_t > SETTLE_S:
+                self._enter(Phase.SCAN, t, s=self.s, sweep=self.sweep)
+                self._scan_t0 = t
+                self._s0 = self.s
+        elif ph is Phase.SCAN:
+            self._scan_step(obs, info, t, p_now, R_now)
+        elif ph is Phase.STOPPED:
+            if c.move_case == 1:
+                up = self._target[0] + np.array([0, 0, 0.12])
+                self._segment = Segment(self._target[0], self._target[1], up, self._target[1], t)
+                self._retract_to_home = True
+                self._enter(Phase.RETRACT, t)
+            else:
+                self._target = (p_now.copy(), self._target[1], 0.0)  # stay, release the force
+                self._enter(Phase.WAIT_STILL, t)
+                self.trigger.reset()
+                self._still_since = None
+        elif ph is Phase.RETRACT:
+            p, R, arrived = self._segment.at(t)
+            self._target = (p, R, 0.0)
+            if arrived and self._retract_to_home:
+                self._segment = Segment(p, R, *self._home, t)
+                self._retract_to_home = False
+            elif arrived:
+                self._enter(Phase.WAIT_STILL, t)
+                self.trigger.reset()
+                self._still_since = None
+        elif ph is Phase.WAIT_STILL:
+            if self._new_camera_frame(t):
+                arm, robot = self._arm_masks(obs, info)
+                check = self.trigger.update_masks(np.asarray(arm, bool), robot)
+                if np.isfinite(check.dice) and not check.below:
+                    self._still_since = t if self._still_since is None else self._still_since
+                elif np.isfinite(check.dice):
+                    self._still_since = None
+                if self._still_since is not None and t - self._still_since >= STILL_S:
+                    self._enter(Phase.REREGISTER, t)
+        elif ph is Phase.REREGISTER:
+            if self._pending_T_mc is None and self._new_camera_frame(t):
+                self._reregister(obs, info, t)
+            elif self._pending_T_mc is not None and (still is not None or t - self._phase_t > MARKER_WAIT_S):
+                self._decide_resume(t, None if still is None else self._marker(still, t))
+        elif ph is Phase.RETURN:
+            p, R, arrived = self._segment.at(t)
+            self._target = (p, R, 0.0)
+            if arrived:
+                self._enter(Phase.DESCEND, t)
+        elif ph is Phase.FINISH:
+            p, R, arrived = self._segment.at(t)
+            self._target = (p, R, 0.0)
+            if arrived:
+                self._enter(Phase.DONE, t)
+        p, R, f = self._target
+        return np.concatenate([p, _rotvec(R), [f]])
+
+    def _register_initial(self, obs, info, t) -> None:
+        from russ_sim.registration import register_ct
+
+        try:
+            cloud = self._cloud(obs, info)
+        except ValueError as exc:
+            self.log(t, "register_failed", reason=str(exc))
+            return
+        reg = register_ct(cloud, self.skin_template)
+        if not reg.result.success and not self.config.oracle_transform:
+            self.log(t, "register_failed", reason=getattr(reg.result, "reason", "no success"))
+            return
+        self.T_base_ct = reg.T_base_ct
+        if self.config.oracle_transform:
+            self.T_base_ct = self._true_T_base_ct(info)
+        self._last_cloud = cloud
+        self._plan(self.T_base_ct)
+        self.s = 0.0
+        self._phase_t = t
+        self.log(t, "registered", rmse_mm=1e3 * float(reg.result.rmse), fitness=float(reg.result.fitness),
+                 path_length_mm=1e3 * self.planned_length)
+
+    def _start_approach(self, t) -> None:
+        p0, R0, _ = self._pose_at(self.s)
+        hover = p0 - HOVER_M * R0[:, 2]  # back off along the beam axis
+        p_now, R_now = self._target[0], self._target[1]
+        self._segment = Segment(p_now, R_now, hover, R0, t)
+        self._enter(Phase.APPROACH, t, s=self.s)
+
+    def _scan_step(self, obs, info, t, p_now, R_now) -> None:
+        c = self.config
+        tr = self.trajectory
+        self.s = min(self._s0 + c.scan_speed_m_s * (t - self._scan_t0), float(tr.arc_length[-1]))
+        p, R, i = self._pose_at(self.s)
+        self._target = (p, R, c.scan_force_n)
+        if self._new_us_frame(t):
+            self._record_frame(obs, t, p_now, R_now)
+            if c.confidence_correction and t - self._last_conf_t >= c.confidence_every_s:
+                self._last_conf_t = t
+                conf = confidence_map(obs["bmode"])
+                ang = correction_angle(conf)
+                if ang.valid and abs(np.degrees(ang.theta)) >= c.correction_threshold_deg:
+                    theta = float(np.clip(ang.theta, -np.radians(c.max_correction_deg), np.radians(c.max_correction_deg)))
+                    self._apply_correction(theta, i)
+                    self.corrections += 1
+                    self.log(t, "confidence_correction", theta_deg=float(np.degrees(ang.theta)), index=i)
+        if self._new_camera_frame(t):
+            arm, robot = self._arm_masks(obs, info)
+            check = self.trigger.update_masks(np.asarray(arm, bool), robot)
+            self.dice_log.append((t, check.dice))
+            if check.triggered:
+                # The arm began to move up to (lag + consecutive) camera frames earlier: the
+                # frames since then image a moving phantom. Drop them; the break point is
+                # where the last good frame was taken.
+                onset = t - (c.dice_lag_frames + self._trigger_config.consecutive) * c.camera_every * self.dt
+                while self.frames and self.frames[-1].sweep == self.sweep and self.frames[-1].time > onset:
+                    self.frames.pop()
+                    self.frame_s.pop()
+                same = bool(self.frames) and self.frames[-1].sweep == self.sweep
+                self._break_s = self.frame_s[-1] if same else self.s
+                self.log(t, "motion_detected", dice=float(check.dice), s=self.s, break_s=self._break_s)
+                self._target = (p_now.copy(), R_now.copy(), 0.0)
+                self._enter(Phase.STOPPED, t)
+                return
+        if self.s >= tr.arc_length[-1] - 1e-9:
+            self.sweep_complete = True
+            up = p - HOVER_M * 3 * R[:, 2]
+            self._segment = Segment(p, R, up, R, t)
+            self._enter(Phase.FINISH, t)
+
+    def _record_frame(self, obs, t, p_now, R_now) -> None:
+        if self._last_frame_pos is not None and np.linalg.norm(p_now - self._last_frame_pos) < FRAME_STEP_M:
+            return
+        self._last_frame_pos = p_now.copy()
+        img = obs["bmode"]
+        vessel = None
+        if self.vessel_segmenter is not None:
+            vessel = np.asarray(self.vessel_segmenter(img), bool)[::FRAME_STRIDE, ::FRAME_STRIDE]
+        self.frames.append(TrackedFrame(t, img[::FRAME_STRIDE, ::FRAME_STRIDE].copy(), vessel,
+                                        make_transform(R_now, p_now), self.sweep, FRAME_STRIDE))
+        self.frame_s.append(self.s)
+
+    def _reregister(self, obs, info, t) -> None:
+        from russ_sim.registration import reregister
+
+        try:
+            after = self._cloud(obs, info)
+        except ValueError as exc:
+            self.log(t, "reregister_failed", reason=str(exc))
+            self.resumed.append(False)
+            return self._end_sweep(t, "no arm cloud after the move")
+        est = reregister(after, self.T_base_ct, self.skin_template)
+        T_mc = est.T_mc
+        if self.config.oracle_transform:
+            T_mc = self._true_T_base_ct(info) @ invert(self.T_base_ct)
+        elif not est.result.success:
+            self.log(t, "reregister_failed", reason=getattr(est.result, "reason", ""))
+            self.resumed.append(False)
+            return self._end_sweep(t, "re-registration failed")
+        self._pending_T_mc = T_mc
+        self._phase_t = t
+        self.log(t, "reregistered", rmse_mm=1e3 * float(est.result.rmse), fitness=float(est.result.fitness))
+
+    def _decide_resume(self, t, marker_after) -> None:
+        """Eq. 7 with the marker before and after the move; resume when e_mc < threshold."""
+        from russ_sim.registration import e_mc
+
+        T_mc, self._pending_T_mc = self._pending_T_mc, None
+        err = float("nan")
+        if self.marker_before is not None and marker_after is not None:
+            err = e_mc(self.marker_before, marker_after, T_mc)
+        self.e_mc_list.append(err)
+        self.T_mc_list.append(T_mc)
+        resume = bool(np.isfinite(err) and err < self.config.resume_threshold_m)
+        self.resumed.append(resume)
+        self.log(t, "e_mc", e_mc_mm=1e3 * err, resume=resume)
+        if not resume:
+            return self._end_sweep(t, "e_mc above the threshold" if np.isfinite(err) else "marker not seen")
+        self.T_base_ct = T_mc @ self.T_base_ct
+        self.marker_before = marker_after
+        # the whole path follows the phantom (rolls and arc lengths stay); resume at the break
+        from russ_sim.planning import map_trajectory
+
+        self.trajectory = map_trajectory(self.trajectory, T_mc, 0)
+        self.sweep += 1
+        self.s = self._break_s
+        self._last_frame_pos = None
+        p0, R0, _ = self._pose_at(self.s)
+        hover = p0 - HOVER_M * R0[:, 2]
+        self._segment = Segment(self._target[0], self._target[1], hover, R0, t)
+        self.trigger.reset()
+        self._enter(Phase.RETURN, t, s=self.s)
+
+    def _end_sweep(self, t, reason) -> None:
+        self.failure = reason
+        p, R = self._target[0], self._target[1]
+        self._segment = Segment(p, R, *self._home, t)
+        self._enter(Phase.FINISH, t, reason=reason)
+
+    def _true_T_base_ct(self, info) -> np.ndarray:
+        if info is None or "phantom_pose" not in info:
+            raise ValueError("oracle_transform needs info['phantom_pose'] (ground truth) from the env")
+        pp = info["phantom_pose"]
+        return make_transform(_mat(pp[3:]), pp[:3])
+
+    # --- stitching -----------------------------------------------------------------
+
+    def stitched_poses(self, method: str) -> list[np.ndarray]:
+        """Probe poses of every tracked frame placed for compounding after the last move:
+        'none' (as recorded), 'registration' (earlier sweeps carried by T_mc) or 'fine'
+        (Eq. 8–9 at each junction)."""
+        from russ_sim.compounding import STITCH_METHODS
+
+        if method not in STITCH_METHODS:
+            raise ValueError(f"method must be one of {STITCH_METHODS}, got {method!r}")
+        poses = [f.T_base_probe for f in self.frames]
+        sweeps = np.array([f.sweep for f in self.frames])
+        if method == "none" or not self.T_mc_list:
+            return [T.copy() for T in poses]
+        out = [T.copy() for T in poses]
+        for k, T_mc in enumerate(self.T_mc_list[: self.sweep]):
+            before = np.nonzero(sweeps <= k)[0]
+            after = np.nonzero(sweeps == k + 1)[0]
+            if len(before) == 0:
+                continue
+            moved = [out[i] for i in before]
+            if method == "fine" and len(after) > 0:
+                la, fi = before[-1], after[0]
+                c_be = self._junction_centroid(before[::-1][:JUNCTION_CENTROIDS])
+                c_af = self._junction_centroid(after[:JUNCTION_CENTROIDS])
+                moved = fine_adjustment(moved, T_mc, out[la], out[fi], c_be, c_af)
+            else:
+                moved = registration_poses(moved, T_mc)
+            for i, T in zip(before, moved):
+                out[i] = T
+        return out
+
+    def _junction_centroid(self, indices):
+        """Median vessel centroid (u, v) over a few frames at a junction (ours: one frame's
+        centroid, as in Eq. 9, carries that frame's segmentation noise)."""
+        cs = [c for c in (self._centroid(self.frames[i]) for i in indices) if c is not None]
+        return np.median(np.array(cs), axis=0) if cs else None
+
+    @staticmethod
+    def _centroid(frame: TrackedFrame):
+        if frame.vessel is None:
+            return None
+        return vessel_centroid_px(frame.vessel, frame.stride)

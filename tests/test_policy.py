@@ -1,0 +1,60 @@
+"""End-to-end episodes: the MotionAwarePolicy on the env with seeded random phantom moves
+(both cases of the paper), against ground truth. Short sweeps and the `fast_scan` preset
+(lower sensor rates) keep each episode under a minute of wall time."""
+
+import numpy as np
+import pytest
+
+from russ_sim.bench.episode import GROUND_TRUTH_INFO, policy_info, run_episode
+from russ_sim.config import load_task
+
+
+class GroundTruthGuard(dict):
+    """An info dict that fails the test if the policy reads a ground-truth key."""
+
+    def __getitem__(self, key):
+        if key in GROUND_TRUTH_INFO:
+            raise AssertionError(f"the policy read ground truth info[{key!r}]")
+        return super().__getitem__(key)
+
+    def get(self, key, default=None):
+        if key in GROUND_TRUTH_INFO:
+            raise AssertionError(f"the policy read ground truth info[{key!r}]")
+        return super().get(key, default)
+
+
+def _config(case, **kw):
+    base = dict(move_case=case, sweep_start_m=0.12, sweep_length_m=0.10, move_window_s=(10.0, 11.5),
+                episode_s=60.0)
+    base.update(kw)
+    return load_task("fast_scan", **base)
+
+
+def test_policy_info_hides_every_ground_truth_key():
+    info = {k: 1 for k in GROUND_TRUTH_INFO} | {"sim_time": 0.0, "camera_still": None}
+    kept = policy_info(info, load_task("fast_scan"))
+    assert set(kept) == {"sim_time", "camera_still"}
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("seed, case", [(1, 1), (2, 2)])
+def test_episode_with_a_random_move(seed, case, monkeypatch):
+    import russ_sim.bench.episode as ep
+
+    monkeypatch.setattr(ep, "policy_info", lambda info, config: GroundTruthGuard(policy_info(info, config)))
+    res = run_episode(seed=seed, config=_config(case), progress=False, record=False)
+    s = res.summary
+    assert s["moves_applied"] == 1 and s["moves_detected"] == 1 and s["false_stops"] == 0, s["events"]
+    assert s["detection_delay_s"][0] < 0.5
+    assert s["resumed"] == [True] and s["sweep_complete"], s["events"]
+    assert s["e_mc_true_mm"][0] < 10.0
+    assert abs(s["e_mc_mm"][0] - s["e_mc_true_mm"][0]) < 1.0
+    assert s["coverage"] >= 0.95
+    g = s["stitch_gap_mm"]
+    assert g["fine"] < g["registration"] < g["none"], g
+    assert not s["safety_stop"] and s["force_max_N"] < res.policy.config.safety_force_n
+    # the probe resumed where it stopped: the first tracked frame after the move images the
+    # break point (within 2 mm along the path, in the phantom's frame)
+    br = [e for e in res.policy.events if e.kind == "motion_detected"][0].detail["s"]
+    resumed_at = [e for e in res.policy.events if e.kind == "scan"][1].detail["s"]
+    assert abs(resumed_at - br) < 0.002
