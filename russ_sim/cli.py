@@ -1,6 +1,12 @@
 """russ-sim command line.
 
-    russ-sim run [--seed S] [--out DIR]   main job: press and slide the probe on the phantom
+    russ-sim run [--seed S] [--out DIR] [--task T] [--case 1|2]   main job: one motion-aware episode
+    russ-sim press-slide [--seed S]       twin-core check: press and slide the probe on the phantom
+    russ-sim train-seg --variant arm|forearm [--out FILE]   train the arm UNet-VGG16 on renders
+    russ-sim train-bmode [--out FILE]     train the B-mode vessel U-Net on rendered sweeps
+    russ-sim eval-seg [--n N] [--seed S]  Table I on held-out renders: Dice, ms/image, both variants
+    russ-sim eval-bmode                   vessel centroid error on held-out sweeps
+    russ-sim eval-trigger                 motion trigger: static scene + robot sweep, 5 mm / 3 deg moves
 """
 
 from __future__ import annotations
@@ -30,6 +36,35 @@ def _write_json_atomic(path: Path, obj: dict) -> None:
 
 
 def cmd_run(args: argparse.Namespace) -> int:
+    """Main job: one full motion-aware episode of the task, metrics against ground truth."""
+    from russ_sim.bench.episode import print_summary, run_episode
+    from russ_sim.config import load_task
+
+    overrides = {}
+    if args.case is not None:
+        overrides["move_case"] = args.case
+    for item in args.set or []:
+        key, sep, value = item.partition("=")
+        if not sep:
+            raise SystemExit(f"russ-sim run: --set takes key=value, got {item!r}")
+        import yaml
+
+        overrides[key] = yaml.safe_load(value)
+    try:
+        config = load_task(args.task, **overrides)
+    except (ValueError, TypeError) as exc:
+        raise SystemExit(f"russ-sim run: {exc}") from None
+    out = Path(args.out) if args.out else Path("runs") / f"{config.name}_seed{args.seed}"
+    print(f"russ-sim run: task {config.name} (case {config.move_case}, {config.moves} move(s)), seed {args.seed}; "
+          f"sensors: camera {config.control_hz / config.camera_every:.1f} fps, ultrasound "
+          f"{config.control_hz / config.ultrasound_every:.0f} fps ...", flush=True)
+    res = run_episode(seed=args.seed, config=config, out_dir=out, progress=not args.quiet, record=not args.no_record)
+    print_summary(res.summary)
+    print(f"  wrote {out}/summary.json, episode.png, volume.nrrd (+ _vessel)" + ("" if args.no_record else ", episode.rrd"))
+    return 0 if res.summary["sweep_complete"] else 1
+
+
+def cmd_press_slide(args: argparse.Namespace) -> int:
     from russ_sim.bench.contact import press, slide
 
     rng = np.random.default_rng(args.seed)
@@ -69,18 +104,223 @@ def cmd_run(args: argparse.Namespace) -> int:
     return 0
 
 
+def _weights_dir() -> Path:
+    from russ_sim.perception.checkpoint import WEIGHTS_DIR
+
+    return WEIGHTS_DIR
+
+
+def cmd_train_seg(args: argparse.Namespace) -> int:
+    from russ_sim.training.train_segmenter import SegTrainConfig, train_segmenter
+
+    try:  # the config names the valid choices of a bad setting
+        cfg = SegTrainConfig(variant=args.variant, width=args.width, input_width=args.input_width,
+                             input_height=args.input_height, n_images=args.images,
+                             data_seed=args.data_seed if args.data_seed is not None else (1 if args.variant == "arm" else 2),
+                             epochs=args.epochs, max_iters=args.max_iters, loss=args.loss, threads=args.threads,
+                             seed=args.seed, init_from=args.init_from, lr=args.lr)
+    except ValueError as exc:
+        raise SystemExit(f"russ-sim train-seg: {exc}") from None
+    out = Path(args.out) if args.out else _weights_dir() / f"unet_vgg16_{args.variant}.pt"
+    m = train_segmenter(cfg, out, progress=not args.quiet)
+    print(f"train-seg: best validation Dice {m['val_dice_mean']:.4f} ± {m['val_dice_std']:.4f} after "
+          f"{m['iterations']} iterations -> {out}")
+    return 0
+
+
+def cmd_train_bmode(args: argparse.Namespace) -> int:
+    from russ_sim.training.train_bmode import BModeTrainConfig, train_bmode
+
+    try:
+        cfg = BModeTrainConfig(n_sweeps=args.sweeps, epochs=args.epochs, max_iters=args.max_iters, loss=args.loss,
+                               threads=args.threads, seed=args.seed)
+    except ValueError as exc:
+        raise SystemExit(f"russ-sim train-bmode: {exc}") from None
+    out = Path(args.out) if args.out else _weights_dir() / "bmode_unet_vessel.pt"
+    m = train_bmode(cfg, out, progress=not args.quiet)
+    print(f"train-bmode: best validation centroid error {m['centroid_error_median_mm']:.3f} mm (median) after "
+          f"{m['iterations']} iterations -> {out}")
+    return 0
+
+
+def cmd_eval_seg(args: argparse.Namespace) -> int:
+    import torch
+
+    from russ_sim.training.evaluate import evaluate_segmentation, time_full_width
+
+    torch.set_num_threads(args.threads)
+    backends = tuple(args.backends.split(","))
+    results = [evaluate_segmentation(v, args.n, args.seed + k, backends, progress=not args.quiet)
+               for k, v in enumerate(args.variants.split(","))]
+    if "arm" in args.variants.split(",") and args.n_default > 0:  # the env's own look (no randomisation)
+        results.append(evaluate_segmentation("arm", args.n_default, args.seed + 10, backends, progress=not args.quiet,
+                                             randomize_look=False))
+    full = [time_full_width(tuple(results[0]["backends"].get("learned", {}).get("input_size", (256, 192)))),
+            time_full_width((512, 512))]
+    print(f"\nTable I (held-out renders, Dice at the camera's {results[0]['frame_size'][0]}x"
+          f"{results[0]['frame_size'][1]}; ms per image incl. resizing, {args.threads} CPU thread(s))")
+    print(f"  {'dataset':<22} {'backend':<10} {'Dice':>17} {'occluded':>9} {'min':>6} {'ms/image':>9}  samples (occluded)")
+    for r in results:
+        name = f"{r['variant']} ({'randomised' if r['randomized'] else 'default look'})"
+        for b, row in r["backends"].items():
+            print(f"  {name:<22} {b:<10} {row['dice_mean']:>8.4f} ± {row['dice_std']:.4f} "
+                  f"{row['dice_occluded_mean']:>9.4f} {row['dice_min']:>6.3f} {row['ms_median']:>9.1f}  "
+                  f"{r['n_images']} ({r['n_occluded']}), seed {r['seed']}")
+    for f in full:
+        print(f"  full-width UNet-VGG16 (width {f['width']:g}, {f['parameters'] / 1e6:.1f} M params) at "
+              f"{f['input_size'][0]}x{f['input_size'][1]}: {f['ms_median']:.0f} ms per image (forward only)")
+    print("  paper (GTX 1080, 512x512): phantom 0.94 ± 0.04, 5.3 ± 0.6 ms (633); forearm 0.95 ± 0.03, 5.4 ± 0.6 ms (704)")
+    if args.out:
+        _write_json_atomic(Path(args.out), {"segmentation": results, "full_width": full, "threads": args.threads})
+        print(f"  wrote {args.out}")
+    return 0
+
+
+def cmd_eval_bmode(args: argparse.Namespace) -> int:
+    import torch
+
+    from russ_sim.training.evaluate import evaluate_vessel
+
+    torch.set_num_threads(args.threads)
+    r = evaluate_vessel(args.sweeps, 25, args.seed, progress=not args.quiet)
+    print(f"\nB-mode vessel U-Net on held-out sweeps ({r['n_sweeps']} sweeps, {r['n_frames']} frames, seed {r['seed']}, "
+          f"unseen scatterer seeds):")
+    print(f"  centroid error: median {r['centroid_error_median_mm']:.3f} mm, p90 {r['centroid_error_p90_mm']:.3f} mm, "
+          f"max {r['centroid_error_max_mm']:.3f} mm over {r['n_with_vessel'] - r['missed']} frames with the vessel "
+          f"(goal: median < 0.5 mm)")
+    print(f"  missed {r['missed']}/{r['n_with_vessel']}; false detections {r['false_detections']}/{r['n_without_vessel']} "
+          f"frames without the vessel; Dice {r['dice_mean']:.4f} ± {r['dice_std']:.4f}; {r['ms_median']:.1f} ms per frame")
+    if args.out:
+        _write_json_atomic(Path(args.out), r)
+        print(f"  wrote {args.out}")
+    return 0
+
+
+def cmd_eval_trigger(args: argparse.Namespace) -> int:
+    import torch
+
+    from russ_sim.perception import load_arm_segmenter
+    from russ_sim.perception.motion import MotionTriggerConfig
+    from russ_sim.training.evaluate import trigger_scenarios
+
+    torch.set_num_threads(args.threads)
+    try:
+        cfg = MotionTriggerConfig(lag_frames=args.lag, threshold=args.threshold, mode=args.mode)
+    except ValueError as exc:
+        raise SystemExit(f"russ-sim eval-trigger: {exc}") from None
+    # The oracle reads the ground truth of the scenario's own scene, so the runner makes it.
+    seg = None if args.backend == "oracle" else load_arm_segmenter("arm", args.backend)
+    runs = trigger_scenarios(seg, cfg, static_s=args.static_s, seed=args.seed, progress=not args.quiet)
+    fps = 30.0
+    print(f"\nMotion trigger ({args.backend} masks, mode {cfg.mode}, j = {cfg.lag_frames} frames, T_dice = "
+          f"{cfg.threshold}, {cfg.consecutive} frames in a row; camera noise on; probe sweeping along the arm in contact)")
+    ok = True
+    for r in runs:
+        if r.move_frame is None:
+            good = r.trigger_frame is None
+            print(f"  {r.name:<28} {r.frames} frames ({r.frames / fps:.0f} s): "
+                  f"{'no trigger' if good else f'FALSE TRIGGER at frame {r.trigger_frame}'}; lowest score {r.min_score:.4f}")
+        else:
+            d = r.delay_s(fps)
+            good = d is not None and d <= 0.3
+            early = r.trigger_frame is not None and r.trigger_frame < r.move_frame
+            what = ("FALSE TRIGGER before the move" if early else
+                    f"triggered after {d:.3f} s" if d is not None else "NOT triggered")
+            print(f"  {r.name:<28} {what} (goal <= 0.3 s); lowest score before the move {r.min_score:.4f}")
+        ok &= good
+    print(f"  {'all met' if ok else 'NOT all met'}")
+    if args.out:
+        _write_json_atomic(Path(args.out), {"config": cfg.__dict__, "backend": args.backend,
+                                            "runs": [{**r._asdict(), "delay_s": r.delay_s(fps)} for r in runs]})
+        print(f"  wrote {args.out}")
+    return 0 if ok else 1
+
+
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(prog="russ-sim", description="russ_sim: robotic ultrasound digital twin")
     sub = ap.add_subparsers(dest="command", required=True, metavar="COMMAND")
-    run = sub.add_parser("run", help="main job: press and slide the probe on the arm phantom, print force/tracking figures")
-    run.add_argument("--seed", type=int, default=0, help="random seed of the start station (default 0)")
-    run.add_argument("--out", type=str, default=None, help="folder for press_slide.json (optional)")
-    run.add_argument("--force", type=float, default=5.0, help="desired contact force, N (default 5)")
-    run.add_argument("--distance", type=float, default=0.10, help="slide length, m (default 0.10)")
-    run.add_argument("--speed", type=float, default=0.01, help="slide speed, m/s (default 0.01)")
+    run = sub.add_parser("run", help="main job: one motion-aware scan episode with a random phantom move")
+    run.add_argument("--seed", type=int, default=0, help="episode seed (phantom move, sensor noise; default 0)")
+    run.add_argument("--out", type=str, default=None, help="output folder (default runs/<task>_seed<S>)")
+    run.add_argument("--task", default="motion_aware_scan", help="task file in envs/ (default motion_aware_scan; "
+                     "fast_scan lowers the sensor rates)")
+    run.add_argument("--case", type=int, choices=(1, 2), default=None, help="1: robot leaves the view; 2: stays in contact")
+    run.add_argument("--set", action="append", metavar="KEY=VALUE", help="override a TaskConfig field (repeatable)")
+    run.add_argument("--no-record", action="store_true", help="skip the Rerun recording")
+    run.add_argument("--quiet", action="store_true", help="no progress bar")
     run.set_defaults(func=cmd_run)
+    ps = sub.add_parser("press-slide", help="twin-core check: press 5 N and slide 100 mm, force/tracking figures")
+    ps.add_argument("--seed", type=int, default=0, help="random seed of the start station (default 0)")
+    ps.add_argument("--out", type=str, default=None, help="folder for press_slide.json (optional)")
+    ps.add_argument("--force", type=float, default=5.0, help="desired contact force, N (default 5)")
+    ps.add_argument("--distance", type=float, default=0.10, help="slide length, m (default 0.10)")
+    ps.add_argument("--speed", type=float, default=0.01, help="slide speed, m/s (default 0.01)")
+    ps.set_defaults(func=cmd_press_slide)
+
+    losses = "mse, bce, dice or bce+dice"
+    ts = sub.add_parser("train-seg", help="train the arm/forearm UNet-VGG16 on domain-randomised renders")
+    ts.add_argument("--variant", choices=("arm", "forearm"), default="arm")
+    ts.add_argument("--out", default=None, help="checkpoint file (default: the shipped one in russ_sim/perception/weights/)")
+    ts.add_argument("--width", type=float, default=0.125, help="channel width multiplier (1.0 = paper; default 0.125)")
+    ts.add_argument("--input-width", type=int, default=256, help="net input width, multiple of 32 (paper 512)")
+    ts.add_argument("--input-height", type=int, default=192, help="net input height, multiple of 32 (paper 512)")
+    ts.add_argument("--images", type=int, default=3000, help="rendered frames, split 8:2 (default 3000)")
+    ts.add_argument("--data-seed", type=int, default=None, help="render seed (default 1 arm, 2 forearm)")
+    ts.add_argument("--epochs", type=int, default=3)
+    ts.add_argument("--lr", type=float, default=1e-3, help="Adam learning rate (paper 1e-3)")
+    ts.add_argument("--max-iters", type=int, default=None)
+    ts.add_argument("--loss", default="mse", help=f"{losses}; default pixel-wise MSE as in the paper")
+    ts.add_argument("--threads", type=int, default=1, help="torch CPU threads (default 1)")
+    ts.add_argument("--init-from", default=None, help="start from this checkpoint (e.g. the arm net for --variant forearm)")
+    ts.add_argument("--seed", type=int, default=0)
+    ts.add_argument("--quiet", action="store_true", help="no progress bars")
+    ts.set_defaults(func=cmd_train_seg)
+
+    tb = sub.add_parser("train-bmode", help="train the B-mode vessel U-Net (GroupNorm) on rendered sweeps")
+    tb.add_argument("--out", default=None, help="checkpoint file (default: the shipped one)")
+    tb.add_argument("--sweeps", type=int, default=48, help="rendered sweeps of 25 frames, split 9:1 by sweep")
+    tb.add_argument("--epochs", type=int, default=6)
+    tb.add_argument("--max-iters", type=int, default=None)
+    tb.add_argument("--loss", default="bce+dice", help=f"{losses} (default bce+dice)")
+    tb.add_argument("--threads", type=int, default=1)
+    tb.add_argument("--seed", type=int, default=0)
+    tb.add_argument("--quiet", action="store_true")
+    tb.set_defaults(func=cmd_train_bmode)
+
+    es = sub.add_parser("eval-seg", help="Table I: Dice mean ± std and ms/image on held-out renders")
+    es.add_argument("--n", type=int, default=200, help="held-out renders per variant (default 200)")
+    es.add_argument("--seed", type=int, default=1001, help="render seed of the first variant (+1 for the next)")
+    es.add_argument("--variants", default="arm,forearm")
+    es.add_argument("--n-default", type=int, default=50,
+                    help="extra arm renders with the default scene's look (0: none; default 50)")
+    es.add_argument("--backends", default="learned,threshold", help="comma list of learned, threshold")
+    es.add_argument("--threads", type=int, default=1, help="torch CPU threads for the timing (default 1)")
+    es.add_argument("--out", default=None, help="JSON file for the results")
+    es.add_argument("--quiet", action="store_true")
+    es.set_defaults(func=cmd_eval_seg)
+
+    eb = sub.add_parser("eval-bmode", help="vessel centroid error of the B-mode U-Net on held-out sweeps")
+    eb.add_argument("--sweeps", type=int, default=12)
+    eb.add_argument("--seed", type=int, default=12)
+    eb.add_argument("--threads", type=int, default=1)
+    eb.add_argument("--out", default=None)
+    eb.add_argument("--quiet", action="store_true")
+    eb.set_defaults(func=cmd_eval_bmode)
+
+    et = sub.add_parser("eval-trigger", help="motion trigger: no stop on a static scene, stop on 5 mm / 3 deg moves")
+    et.add_argument("--backend", choices=("learned", "oracle", "threshold"), default="learned")
+    et.add_argument("--mode", choices=("segments", "global"), default="segments")
+    et.add_argument("--lag", type=int, default=6, help="j of Eq. 6 in frames (default 6 = 0.2 s)")
+    et.add_argument("--threshold", type=float, default=0.95)
+    et.add_argument("--static-s", type=float, default=20.0, help="length of the static run, s (default 20)")
+    et.add_argument("--seed", type=int, default=0)
+    et.add_argument("--threads", type=int, default=1)
+    et.add_argument("--out", default=None)
+    et.add_argument("--quiet", action="store_true")
+    et.set_defaults(func=cmd_eval_trigger)
+
     args = ap.parse_args(argv)
-    if args.command == "run":
+    if args.command == "press-slide":
         if not (0 < args.force <= 30):
             ap.error(f"--force must be in (0, 30] N, got {args.force}")
         if not (0 < args.distance <= 0.3):

@@ -1,0 +1,178 @@
+"""Camera motion monitor (paper Sec. III-C, Eq. 6): stop the robot when the arm moves.
+
+Eq. 6 compares the arm mask of frame i with that of frame i−j:
+C_d = 2|S_{i−j} ∩ S_i| / (|S_{i−j}| + |S_i|), and the robot stops when C_d < T_dice = 0.95.
+
+Three additions make it hold up in the twin (measured, see MODEL_CARD.md):
+  * Robot occlusion: the segmenter also gives the robot's mask; pixels covered by the
+    robot in either frame (dilated by `robot_margin` of the image width, where the arm
+    mask is least certain) are left out of both masks before Eq. 6. A probe sliding over
+    the arm then changes nothing that is compared.
+  * Sensitivity along the arm: the whole-mask C_d is an area ratio, so a shift along the
+    arm's long axis only changes the two ends: with the ground-truth masks of the default
+    camera a 5 mm shift along the arm gives C_d = 0.987, never below 0.95. Eq. 6 is
+    therefore also evaluated on `segments` slices of the reference mask across its
+    principal axis (pixels of both frames binned by their projection on the axis, clipped
+    to the reference's extent); the trigger uses the smallest slice C_d. A slice holds
+    the whole width of the arm, so noise along its edge averages out, while the end
+    slices see the full axial shift. Slices with less than `min_fill` of the median
+    slice's visible reference pixels (occluded, or a sliver) are not scored.
+  * Sensor noise: the masks of the last `average_frames` frames are averaged (and so are
+    those ending at frame i−j), and Eq. 6 is taken in its fuzzy-set form
+    2·Σ min(a, b) / (Σa + Σb), equal to Eq. 6 on binary masks and 1 for identical soft
+    ones: an edge pixel that flickers between frames no longer counts as motion.
+Calibration (shipped arm net; static, noisy scene with the probe sweeping over the arm;
+seeds 100 and 300, 300 + 600 frames; moves from seed 200 — `russ-sim eval-trigger` uses
+seed 0): single frames, 12 slices, 6 px margin: smallest static score 0.936, false stops;
+3-frame average, 10 slices: 0.955; and a 10 px robot margin: 0.984 — the low scores were
+the arm mask's edge along the probe. Every 5 mm / 3° move still fell to 0.84–0.94 and
+triggered 2–4 frames after it began.
+A trigger needs `consecutive` scores below the threshold in a row. `mode="global"` with
+`average_frames=1` gives the paper's plain whole-mask rule.
+"""
+
+from __future__ import annotations
+
+from collections import deque
+from dataclasses import dataclass
+from typing import Callable, NamedTuple
+
+import cv2
+import numpy as np
+
+
+MODES = ("segments", "global")
+
+
+@dataclass(frozen=True)
+class MotionTriggerConfig:
+    lag_frames: int = 6  # j of Eq. 6 (0.2 s at 30 fps)
+    threshold: float = 0.95  # T_dice
+    mode: str = "segments"
+    segments: int = 10
+    average_frames: int = 3
+    min_fill: float = 0.5
+    robot_margin: float = 0.02  # × image width (10 px at 512)
+    consecutive: int = 2
+    min_arm_fraction: float = 0.002  # fewer visible arm pixels (× image area) than this: nothing to compare
+
+    def __post_init__(self) -> None:
+        if self.mode not in MODES:
+            raise ValueError(f"mode must be one of {MODES}, got {self.mode!r}")
+        if self.lag_frames < 1 or self.segments < 1 or self.consecutive < 1 or self.average_frames < 1:
+            raise ValueError("lag_frames, segments, average_frames and consecutive must be >= 1")
+        if not (0 < self.threshold < 1):
+            raise ValueError(f"threshold must be in (0, 1), got {self.threshold}")
+        if not (0 <= self.min_fill <= 1 and 0 <= self.robot_margin < 0.5):
+            raise ValueError("min_fill must be in [0, 1] and robot_margin in [0, 0.5)")
+
+
+class MotionCheck(NamedTuple):
+    frame: int  # index of the frame just processed
+    dice: float  # Eq. 6 on the visible pixels, whole mask (nan until enough frames exist)
+    dice_min_segment: float  # smallest slice C_d (nan in mode "global" or without a reference)
+    below: bool  # this frame's score < threshold
+    triggered: bool  # `consecutive` frames below in a row: stop the robot
+
+
+def occlusion_mask(robot_masks: list[np.ndarray | None], margin_px: int) -> np.ndarray | None:
+    """Pixels covered by the robot in any of the frames, dilated by margin_px (None: no masks)."""
+    masks = [m for m in robot_masks if m is not None]
+    if not masks:
+        return None
+    occ = np.logical_or.reduce(masks).astype(np.uint8)
+    if margin_px > 0:
+        k = 2 * margin_px + 1
+        occ = cv2.dilate(occ, cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (k, k)))
+    return occ.astype(bool)
+
+
+def fuzzy_dice(a: np.ndarray, b: np.ndarray) -> float:
+    """Eq. 6 for masks with values in [0, 1]: 2·Σ min(a, b) / (Σa + Σb) (1.0 if both empty)."""
+    total = float(a.sum() + b.sum())
+    return 1.0 if total == 0 else 2.0 * float(np.minimum(a, b).sum()) / total
+
+
+def segment_dice(ref: np.ndarray, cur: np.ndarray, segments: int, min_fill: float) -> float:
+    """Smallest (fuzzy) Eq. 6 over slices across the reference mask's principal axis (see
+    module). ref, cur: masks, bool or in [0, 1]; nan if the reference is too small."""
+    ref = np.asarray(ref, dtype=np.float32)
+    cur = np.asarray(cur, dtype=np.float32)
+    rows, cols = np.nonzero(ref)
+    if rows.size < 2 * segments:
+        return float("nan")
+    w = ref[rows, cols].astype(np.float64)
+    pts = np.column_stack([cols, rows]).astype(np.float64)
+    mean = np.average(pts, axis=0, weights=w)
+    _, vecs = np.linalg.eigh(np.cov((pts - mean).T, aweights=w))
+    axis = vecs[:, -1]
+    s_ref = (pts - mean) @ axis
+    edges = np.linspace(float(s_ref.min()), float(s_ref.max()), segments + 1)
+    # Every pixel where either mask is set, binned by its projection (clipped to the ends).
+    r, c = np.nonzero((ref > 0) | (cur > 0))
+    s_all = (np.column_stack([c, r]) - mean) @ axis
+    bins = np.clip(np.searchsorted(edges, s_all, side="right") - 1, 0, segments - 1)
+    a, b = ref[r, c], cur[r, c]
+    n_ref = np.bincount(bins, a, segments)
+    n_cur = np.bincount(bins, b, segments)
+    n_both = np.bincount(bins, np.minimum(a, b), segments)
+    scored = n_ref >= min_fill * np.median(n_ref)
+    d = 2.0 * n_both[scored] / np.maximum(n_ref[scored] + n_cur[scored], 1e-9)
+    return float(d.min()) if d.size else float("nan")
+
+
+class MotionTrigger:
+    """Feed camera frames in order with `update(rgb)`; it says when the arm has moved.
+
+    segmenter: anything with `masks(rgb) -> (arm, robot | None)` (the perception
+    backends), or a plain callable rgb → arm mask (then no occlusion handling).
+    """
+
+    def __init__(self, segmenter: Callable[[np.ndarray], np.ndarray],
+                 config: MotionTriggerConfig = MotionTriggerConfig()) -> None:
+        self.segmenter = segmenter
+        self.config = config
+        self.reset()
+
+    def reset(self) -> None:
+        c = self.config
+        self._history: deque[tuple[np.ndarray, np.ndarray | None]] = deque(maxlen=c.lag_frames + c.average_frames)
+        self._below_run = 0
+        self._frame = -1
+
+    def _masks(self, rgb: np.ndarray) -> tuple[np.ndarray, np.ndarray | None]:
+        if hasattr(self.segmenter, "masks"):
+            arm, robot = self.segmenter.masks(rgb)
+            return arm, robot
+        return np.asarray(self.segmenter(rgb), dtype=bool), None
+
+    def update(self, rgb: np.ndarray) -> MotionCheck:
+        return self.update_masks(*self._masks(rgb))
+
+    def update_masks(self, arm: np.ndarray, robot: np.ndarray | None = None) -> MotionCheck:
+        """Same as `update`, from masks already segmented."""
+        c = self.config
+        self._frame += 1
+        arm = np.asarray(arm, dtype=bool)
+        if self._history and self._history[-1][0].shape != arm.shape:
+            raise ValueError(f"mask shape changed from {self._history[-1][0].shape} to {arm.shape}; call reset()")
+        self._history.append((arm, robot))
+        if len(self._history) < c.lag_frames + c.average_frames:
+            return MotionCheck(self._frame, float("nan"), float("nan"), False, False)
+        frames = list(self._history)
+        ref_frames, cur_frames = frames[:c.average_frames], frames[-c.average_frames:]
+        occ = occlusion_mask([r for _, r in ref_frames + cur_frames], int(round(c.robot_margin * arm.shape[1])))
+        visible = ~occ if occ is not None else np.ones(arm.shape, dtype=bool)
+        ref_v = np.mean([a for a, _ in ref_frames], axis=0, dtype=np.float32) * visible
+        cur_v = np.mean([a for a, _ in cur_frames], axis=0, dtype=np.float32) * visible
+        if max(float(ref_v.sum()), float(cur_v.sum())) < c.min_arm_fraction * arm.size:
+            # Arm gone from view (or fully occluded) in both frames: nothing to compare.
+            d_all = d_seg = float("nan")
+            below = False
+        else:
+            d_all = fuzzy_dice(ref_v, cur_v)
+            d_seg = segment_dice(ref_v, cur_v, c.segments, c.min_fill) if c.mode == "segments" else float("nan")
+            score = min(d_all, d_seg) if np.isfinite(d_seg) else d_all
+            below = score < c.threshold
+        self._below_run = self._below_run + 1 if below else 0
+        return MotionCheck(self._frame, d_all, d_seg, below, self._below_run >= c.consecutive)

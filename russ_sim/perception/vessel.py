@@ -1,0 +1,88 @@
+"""Vessel (artery lumen) segmentation of B-mode frames and its centroid (paper Eq. 9).
+
+`load_vessel_segmenter()` → callable B-mode (H×W uint8, rows = depth) → bool H×W lumen
+mask. The frame is area-resized to the net's input, the logit map resized back
+bilinearly and thresholded at 0; only the largest connected blob is kept (one artery
+in the field of view), so a speckle false positive cannot pull the centroid.
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import cv2
+import numpy as np
+import torch
+
+from russ_sim.perception.bmode_unet import BModeUNet
+from russ_sim.perception.checkpoint import WEIGHTS_DIR, CheckpointError, load_state, read_checkpoint
+
+SHIPPED_VESSEL_WEIGHTS = WEIGHTS_DIR / "bmode_unet_vessel.pt"
+
+
+def check_bmode(image: np.ndarray) -> np.ndarray:
+    image = np.asarray(image)
+    if image.ndim != 2 or image.dtype != np.uint8:
+        raise ValueError(f"expected a B-mode frame (H, W) uint8, got shape {image.shape} dtype {image.dtype}")
+    return image
+
+
+def bmode_input(image: np.ndarray, size: tuple[int, int]) -> np.ndarray:
+    """The frame as the net sees it: area-resized to size = (width, height), uint8."""
+    image = check_bmode(image)
+    if (image.shape[1], image.shape[0]) == tuple(size):
+        return image
+    return cv2.resize(image, tuple(size), interpolation=cv2.INTER_AREA)
+
+
+def bmode_tensor(images: np.ndarray) -> torch.Tensor:
+    """(N, h, w) uint8 → (N, 1, h, w) float32 centred on 0."""
+    return torch.from_numpy(np.ascontiguousarray(images))[:, None].float().mul_(1.0 / 255.0).sub_(0.5)
+
+
+def largest_blob(mask: np.ndarray) -> np.ndarray:
+    n, lab, stats, _ = cv2.connectedComponentsWithStats(mask.astype(np.uint8), connectivity=8)
+    if n <= 2:
+        return mask.astype(bool)
+    return lab == 1 + int(np.argmax(stats[1:, cv2.CC_STAT_AREA]))
+
+
+def vessel_centroid(mask: np.ndarray) -> tuple[float, float] | None:
+    """(row, column) in pixels of the mask's centroid, None if the mask is empty."""
+    rows, cols = np.nonzero(mask)
+    if rows.size == 0:
+        return None
+    return float(rows.mean()), float(cols.mean())
+
+
+class VesselSegmenter:
+    def __init__(self, path: Path) -> None:
+        blob = read_checkpoint(path, "bmode_unet")
+        cfg = blob["arch_config"]
+        try:
+            self.input_size = (int(cfg["input_width"]), int(cfg["input_height"]))
+            model = BModeUNet(base=int(cfg["base"]), depth=int(cfg["depth"]), groups=int(cfg["groups"]))
+        except (KeyError, TypeError, ValueError) as exc:
+            raise CheckpointError(f"checkpoint {path} has an unusable arch_config {cfg}: {exc}") from None
+        load_state(model, blob, path)
+        self.model = model.eval()
+        self.path = Path(path)
+        self.metrics = blob["metrics"]
+        self.train_config = blob["train_config"]
+
+    @torch.inference_mode()
+    def logits(self, image: np.ndarray) -> torch.Tensor:
+        """(H, W) logit map at the frame's size."""
+        image = check_bmode(image)
+        out = self.model(bmode_tensor(bmode_input(image, self.input_size)[None]))
+        if out.shape[-2:] != image.shape:
+            out = torch.nn.functional.interpolate(out, size=image.shape, mode="bilinear", align_corners=False)
+        return out[0, 0]
+
+    def __call__(self, image: np.ndarray) -> np.ndarray:
+        return largest_blob((self.logits(image) > 0).numpy())
+
+
+def load_vessel_segmenter(weights: str | Path | None = None) -> VesselSegmenter:
+    """The shipped B-mode vessel U-Net (or the checkpoint at `weights`)."""
+    return VesselSegmenter(Path(weights) if weights is not None else SHIPPED_VESSEL_WEIGHTS)

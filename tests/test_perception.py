@@ -1,0 +1,236 @@
+"""Perception: Dice (Eq. 6) against known masks, the shipped checkpoints on fresh renders
+(seeds never used in training), a tiny training run whose loss must fall, checkpoint
+errors, backends, the B-mode vessel centroid, and the motion trigger on a noisy scene with
+the robot sweeping over the arm."""
+
+import mujoco
+import numpy as np
+import pytest
+import torch
+
+from russ_sim.perception import CheckpointError, MotionTrigger, MotionTriggerConfig, dice, load_arm_segmenter
+from russ_sim.perception.checkpoint import save_checkpoint
+from russ_sim.perception.motion import segment_dice
+from russ_sim.perception.segmenter import input_tensor, to_network_input
+from russ_sim.perception.unet_vgg16 import UNetVGG16, fuse_for_inference
+from russ_sim.perception.vessel import load_vessel_segmenter, vessel_centroid
+
+
+# --- Dice -------------------------------------------------------------------------------
+
+def test_dice_of_known_masks():
+    a = np.zeros((10, 10), bool)
+    b = np.zeros((10, 10), bool)
+    a[0:4, 0:5] = True  # 20 px
+    b[2:6, 0:5] = True  # 20 px, 10 shared
+    assert dice(a, b) == pytest.approx(2 * 10 / 40)
+    assert dice(a, a) == 1.0
+    assert dice(a, ~a) == 0.0
+    assert dice(np.zeros((3, 3)), np.zeros((3, 3))) == 1.0  # both empty: identical
+    valid = np.ones((10, 10), bool)
+    valid[4:6] = False  # hide b's non-shared rows
+    assert dice(a, b, valid) == pytest.approx(2 * 10 / (20 + 10))
+    with pytest.raises(ValueError, match="same shape"):
+        dice(a, b[:5])
+
+
+def test_segment_dice_sees_an_axial_shift_that_the_whole_mask_dice_hides():
+    ref = np.zeros((60, 260), bool)
+    ref[20:45, 50:190] = True  # a 140 × 25 px band, like the arm in the default camera image
+    cur = np.roll(ref, 2, axis=1)  # 2 px along the band (~6 mm there)
+    assert dice(ref, cur) > 0.98
+    assert segment_dice(ref, cur, 12, 0.5) < 0.95
+    assert segment_dice(ref, ref, 12, 0.5) == 1.0
+
+
+# --- tiny training run --------------------------------------------------------------------
+
+def test_tiny_training_run_reduces_the_loss():
+    from russ_sim.training.arm_scenes import ArmSceneConfig, ArmSceneRenderer
+    from russ_sim.training.datasets import soft_target
+    from russ_sim.training.objective import segmentation_loss
+
+    torch.manual_seed(0)
+    renderer = ArmSceneRenderer(ArmSceneConfig(width=256, height=192, n_distractors=2))
+    rng = np.random.default_rng(3)
+    frames = [renderer.sample(rng) for _ in range(4)]
+    renderer.close()
+    size = (128, 96)
+    x = input_tensor(np.stack([to_network_input(f.rgb, size) for f in frames]))
+    y = torch.from_numpy(np.stack([[soft_target(f.arm, size), soft_target(f.robot, size)] for f in frames])).float() / 255
+    model = UNetVGG16(width=0.0625, n_classes=2)
+    model.init_head_bias(y.mean(dim=(0, 2, 3)).tolist())
+    # A larger step than the paper's 1e-3 so that 30 steps show it; the start is already
+    # the best constant guess (prior bias), so the fall is structure learnt from the frames.
+    opt = torch.optim.Adam(model.parameters(), lr=1e-2)
+    losses = []
+    for _ in range(30):
+        loss = segmentation_loss(model(x), y, "mse")
+        opt.zero_grad()
+        loss.backward()
+        opt.step()
+        losses.append(loss.item())
+    assert np.mean(losses[-3:]) < 0.7 * np.mean(losses[:3]), losses
+
+
+def test_fused_network_matches_the_trained_one():
+    model = UNetVGG16(width=0.0625).eval()
+    for m in model.modules():  # non-trivial batch-norm statistics
+        if isinstance(m, torch.nn.BatchNorm2d):
+            m.running_mean.uniform_(-0.2, 0.2)
+            m.running_var.uniform_(0.5, 2.0)
+    x = torch.rand(1, 3, 64, 96) - 0.5
+    with torch.no_grad():
+        ref = model(x)
+        fused = fuse_for_inference(model)(x.contiguous(memory_format=torch.channels_last))
+    assert torch.allclose(ref, fused, atol=1e-4)
+
+
+# --- shipped checkpoints on fresh renders ---------------------------------------------------
+
+# Bounds below the held-out means of MODEL_CARD.md (arm ≈ 0.96, forearm ≈ 0.88 ± 0.15).
+@pytest.mark.parametrize("variant, seed, bound", [("arm", 7001, 0.93), ("forearm", 7002, 0.8)])
+def test_shipped_segmenter_on_fresh_renders(variant, seed, bound):
+    from russ_sim.training.arm_scenes import ArmSceneConfig, ArmSceneRenderer
+
+    seg = load_arm_segmenter(variant)
+    renderer = ArmSceneRenderer(ArmSceneConfig(variant=variant))
+    rng = np.random.default_rng(seed)
+    scores = []
+    for _ in range(6):
+        f = renderer.sample(rng)
+        mask = seg(f.rgb)
+        assert mask.shape == f.arm.shape and mask.dtype == bool
+        scores.append(dice(mask, f.arm))
+    # Any frame size works: the Kinect's full 2048x1536 colour mode.
+    big = seg(np.kron(f.rgb, np.ones((4, 4, 1), np.uint8)))
+    renderer.close()
+    assert big.shape == (4 * f.rgb.shape[0], 4 * f.rgb.shape[1])
+    assert np.mean(scores) > bound, scores
+    assert dice(big[::4, ::4], mask) > 0.97
+
+
+def test_learned_beats_the_threshold_baseline_with_skin_coloured_distractors():
+    from russ_sim.training.arm_scenes import ArmSceneConfig, ArmSceneRenderer
+
+    renderer = ArmSceneRenderer(ArmSceneConfig(variant="arm"))
+    rng = np.random.default_rng(7003)
+    learned, threshold = load_arm_segmenter("arm"), load_arm_segmenter("arm", "threshold")
+    d_l, d_t = [], []
+    for _ in range(6):
+        f = renderer.sample(rng)
+        d_l.append(dice(learned(f.rgb), f.arm))
+        d_t.append(dice(threshold(f.rgb), f.arm))
+    renderer.close()
+    assert np.mean(d_l) > np.mean(d_t)
+
+
+def test_oracle_backend_returns_the_ground_truth(scene):
+    from russ_sim.sensors import SEG_CLASSES, CameraConfig, RGBDCamera
+
+    m, d = scene
+    cam = RGBDCamera(m, CameraConfig(width=256, height=192))
+    frame = cam.capture(d, np.random.default_rng(0), segmentation=True)
+    oracle = load_arm_segmenter(backend="oracle", camera=cam, data=d)
+    masks = oracle.masks(frame.rgb)
+    cam.close()
+    np.testing.assert_array_equal(masks.arm, frame.segmentation == SEG_CLASSES["arm"])
+    np.testing.assert_array_equal(masks.robot, frame.segmentation == SEG_CLASSES["robot"])
+
+
+# --- bad input and bad checkpoints -----------------------------------------------------------
+
+def test_bad_arguments_name_the_valid_choices():
+    with pytest.raises(ValueError, match="variant must be one of"):
+        load_arm_segmenter("leg")
+    with pytest.raises(ValueError, match="backend must be one of"):
+        load_arm_segmenter(backend="magic")
+    with pytest.raises(ValueError, match="needs camera"):
+        load_arm_segmenter(backend="oracle")
+    with pytest.raises(ValueError, match="RGB frame"):
+        load_arm_segmenter(backend="threshold")(np.zeros((10, 10), np.uint8))
+    with pytest.raises(ValueError, match="mode must be one of"):
+        MotionTriggerConfig(mode="fast")
+
+
+def test_missing_corrupt_and_mismatched_checkpoints_fail_clearly(tmp_path):
+    with pytest.raises(CheckpointError, match="missing.*train-seg"):
+        load_arm_segmenter(weights=tmp_path / "nope.pt")
+    bad = tmp_path / "corrupt.pt"
+    bad.write_bytes(b"\x00not a checkpoint" * 10)
+    with pytest.raises(CheckpointError, match="corrupt"):
+        load_arm_segmenter(weights=bad)
+    # Truncated copy of a real checkpoint.
+    from russ_sim.perception.segmenter import SHIPPED_WEIGHTS
+
+    trunc = tmp_path / "truncated.pt"
+    trunc.write_bytes(SHIPPED_WEIGHTS["arm"].read_bytes()[:5000])
+    with pytest.raises(CheckpointError, match="corrupt"):
+        load_arm_segmenter(weights=trunc)
+    # Right format, wrong shapes (width 0.25 weights declared as width 0.125).
+    model = UNetVGG16(width=0.25)
+    wrong = tmp_path / "wrong.pt"
+    save_checkpoint(wrong, arch="unet_vgg16", state_dict=model.state_dict(), train_config={}, metrics={},
+                    arch_config={"width": 0.125, "n_classes": 2, "input_width": 256, "input_height": 192,
+                                 "variant": "arm"})
+    with pytest.raises(CheckpointError, match="does not fit"):
+        load_arm_segmenter(weights=wrong)
+    with pytest.raises(CheckpointError, match="bmode_unet"):
+        load_arm_segmenter(weights=load_vessel_segmenter().path)
+    assert not list(tmp_path.glob("*.tmp"))  # atomic save leaves no temporary file
+
+
+# --- B-mode vessel ---------------------------------------------------------------------------
+
+def test_shipped_vessel_segmenter_finds_the_centroid_on_fresh_sweeps():
+    from russ_sim.training.bmode_sweeps import BModeSweepRenderer
+
+    seg = load_vessel_segmenter()
+    renderer = BModeSweepRenderer(((21, 60.0),))  # a scatterer seed never used in training
+    rng = np.random.default_rng(31)
+    errors = []
+    for _ in range(3):
+        for frame in renderer.sweep(rng, 4):
+            truth = vessel_centroid(frame.vessel_mask) if frame.vessel_mask.sum() >= 200 else None
+            found = vessel_centroid(seg(frame.image))
+            if truth is None:
+                continue
+            assert found is not None
+            errors.append(0.1 * np.hypot(found[0] - truth[0], found[1] - truth[1]))  # 0.1 mm per pixel
+    assert len(errors) >= 6
+    assert np.median(errors) < 0.5
+
+
+# --- motion trigger --------------------------------------------------------------------------
+
+@pytest.mark.slow
+def test_trigger_ignores_the_sweeping_robot_and_fires_on_small_moves():
+    from russ_sim.training.evaluate import trigger_scenarios
+
+    moves = {"along": (np.array([0.0, 0.005, 0.0]), 0.0), "yaw": (np.zeros(3), 3.0)}
+    runs = trigger_scenarios(load_arm_segmenter("arm"), MotionTriggerConfig(), static_s=2.5, move_at_s=0.4,
+                             after_s=0.35, seed=5, moves=moves, progress=False)
+    static, *moved = runs
+    assert static.trigger_frame is None, static
+    for r in moved:
+        assert r.trigger_frame is not None and r.trigger_frame >= r.move_frame, r
+        assert r.delay_s(30.0) <= 0.3, r
+
+
+def test_trigger_logic_on_synthetic_masks():
+    arm = np.zeros((120, 160), bool)
+    arm[50:70, 20:140] = True
+    robot = np.zeros_like(arm)
+    trig = MotionTrigger(lambda rgb: arm, MotionTriggerConfig(lag_frames=2, consecutive=2, average_frames=1))
+    checks = [trig.update_masks(arm, robot) for _ in range(3)]
+    assert [c.triggered for c in checks] == [False, False, False] and checks[-1].dice == 1.0
+    # The robot covers half the arm: hidden pixels are not compared, no trigger.
+    occluded_arm, robot2 = arm.copy(), robot.copy()
+    robot2[40:80, 20:80] = True
+    occluded_arm[robot2] = False
+    checks = [trig.update_masks(occluded_arm, robot2) for _ in range(3)]
+    assert not any(c.triggered for c in checks)
+    # The arm moves 6 px across itself: two frames below threshold, then the trigger.
+    moved = np.roll(arm, 6, axis=0)
+    checks = [trig.update_masks(moved, robot) for _ in range(2)]
+    assert checks[0].below and not checks[0].triggered and checks[1].triggered
