@@ -77,6 +77,7 @@ class TaskConfig:
     dice_threshold: float = 0.95  # T_dice, Eq. 6
     dice_lag_frames: int = 6  # j in Eq. 6 (camera frames; 0.18 s at 33 fps)
     resume_threshold_m: float = 0.01  # e_mc < 1 cm → resume (Eq. 7)
+    resume_without_marker: bool = True  # marker hidden: resume if the registration is good (ours)
     mask_backend: str = "learned"  # arm mask: "learned" (UNet-VGG16), "threshold" (colour/depth baseline), "oracle" (GT)
     oracle_transform: bool = False  # ablation: true T_mc instead of registration
     fine_adjustment: bool = True  # Eq. 8–9 when stitching

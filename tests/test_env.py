@@ -131,7 +131,7 @@ def test_delta_mode_moves_the_target_by_the_documented_increment():
     for _ in range(50):  # +x at full scale (input clipped to 1) for 0.5 s: 0.1 m of target motion
         obs, *_ = env.step(np.array([2.0, 0, 0, 0, 0, 0, 0]))
     target = env.unwrapped._last_target.position
-    assert np.allclose(target - start, [0.1, 0, 0], atol=1e-12)
+    assert np.allclose(target - start, [0.1, 0, 0], atol=1e-6)  # start: the pose after the first step
     for _ in range(100):  # zero increments: the target stays, the probe settles on it
         obs, *_ = env.step(np.zeros(7))
     assert np.linalg.norm(obs["probe_pose"][:3] - target) < 0.002
@@ -139,8 +139,11 @@ def test_delta_mode_moves_the_target_by_the_documented_increment():
 
 
 def test_make_vec_async_runs():
+    # "spawn": a forked child would inherit this process's GL contexts and threads
     envs = gym.make_vec("russ_sim/StaticScan-v0", num_envs=2, vectorization_mode="async",
-                        observe_rgb=False, observe_depth=False, observe_bmode=False, action_mode="delta")
+                        vector_kwargs={"context": "spawn"},
+                        observe_rgb=False, observe_depth=False, observe_bmode=False, action_mode="delta",
+                        still_every_s=0.0)
     obs, _ = envs.reset(seed=0)
     for _ in range(5):
         obs, rew, term, trunc, info = envs.step(np.zeros((2, 7)))

@@ -229,6 +229,7 @@ def _summary(seed, config, env, policy, log, us_gt, sim_time, wall_loop, wall_to
         "centerline_error_mm": centerline_err,
         "stitch_gap_mm": gaps,
         "confidence_corrections": policy.corrections,
+        "vessel_in_view_fraction": float(log["vessel_in_view"][scan].mean()) if scan.any() else 0.0,
         "force_mean_N": float(f_scan.mean()),
         "force_std_N": float(f_scan.std()),
         "force_max_N": float(log["contact_force"].max()) if len(t) else 0.0,

@@ -306,7 +306,7 @@ class ScanEnv(gym.Env):
             "marker_position": self.data.xpos[self._aruco].copy(),
         }
         if self._still is not None:  # sensor data, not ground truth (see TaskConfig.still_every_s)
-            out["camera_still"] = self._still
+            out["camera_still"] = self._still._replace(K=self._still.K.copy())
         if self._masks is not None:
             out["arm_mask"], out["robot_mask"] = self._masks[0].copy(), self._masks[1].copy()
         return out

@@ -32,8 +32,8 @@ SETTLE_S = 0.5  # dwell before the scan starts moving
 STILL_S = 1.0  # the arm must look still for this long before re-registration
 FRAME_STEP_M = 0.0005  # tracked frames kept every 0.5 mm of probe travel
 FRAME_STRIDE = 2  # tracked images kept at 0.2 mm per pixel
-JUNCTION_CENTROIDS = 5  # frames each side of a junction whose vessel centroids Eq. 9 uses
-MARKER_WAIT_S = 3.0  # longest wait for a full-resolution still to read the marker
+MARKER_WAIT_S = 3.0
+RESUME_BLEND_M = 0.005  # after a move, the scan blends from the break pose into the plan over this  # longest wait for a full-resolution still to read the marker
 
 
 class Phase(Enum):
@@ -159,6 +159,8 @@ class MotionAwarePolicy:
         self.planned_length = 0.0
         self.failure: str | None = None
         self._pending_T_mc = None
+        self._resume_pose = None
+        self._break_pose = None
         self.trigger.reset()
 
     def log(self, t: float, kind: str, **detail) -> None:
@@ -282,7 +284,7 @@ class MotionAwarePolicy:
             if arrived:
                 self._enter(Phase.DESCEND, t)
         elif ph is Phase.DESCEND:
-            p0, R0, _ = self._pose_at(self.s)
+            p0, R0 = self._start_pose()
             self._target = (p0, R0, c.scan_force_n)
             if force_est > CONTACT_N and t - self._phase_t > SETTLE_S:
                 self._enter(Phase.SCAN, t, s=self.s, sweep=self.sweep)
@@ -368,11 +370,26 @@ class MotionAwarePolicy:
         self._segment = Segment(p_now, R_now, hover, R0, t)
         self._enter(Phase.APPROACH, t, s=self.s)
 
+    def _start_pose(self) -> tuple[np.ndarray, np.ndarray]:
+        """Where a sweep (re)starts: the planned pose, or after a move the break pose — the
+        probe pose of the last good frame, carried by T_mc — so the first frame after the
+        move images the slice the last one before it did (what Eq. 8 relies on)."""
+        if self._resume_pose is not None:
+            return self._resume_pose[:3, 3].copy(), self._resume_pose[:3, :3].copy()
+        p0, R0, _ = self._pose_at(self.s)
+        return p0, R0
+
     def _scan_step(self, obs, info, t, p_now, R_now) -> None:
         c = self.config
         tr = self.trajectory
         self.s = min(self._s0 + c.scan_speed_m_s * (t - self._scan_t0), float(tr.arc_length[-1]))
         p, R, i = self._pose_at(self.s)
+        if self._resume_pose is not None:  # blend from the break pose into the plan
+            u = min((self.s - self._s0) / RESUME_BLEND_M, 1.0)
+            p = (1 - u) * self._resume_pose[:3, 3] + u * p
+            R = _slerp_R(self._resume_pose[:3, :3], R, u)
+            if u >= 1.0:
+                self._resume_pose = None
         self._target = (p, R, c.scan_force_n)
         if self._new_us_frame(t):
             self._record_frame(obs, t, p_now, R_now)
@@ -399,6 +416,8 @@ class MotionAwarePolicy:
                     self.frame_s.pop()
                 same = bool(self.frames) and self.frames[-1].sweep == self.sweep
                 self._break_s = self.frame_s[-1] if same else self.s
+                # the pose the last good frame was taken at: where the scan picks up again
+                self._break_pose = self.frames[-1].T_base_probe.copy() if same else make_transform(R_now, p_now)
                 self.log(t, "motion_detected", dice=float(check.dice), s=self.s, break_s=self._break_s)
                 self._target = (p_now.copy(), R_now.copy(), 0.0)
                 self._enter(Phase.STOPPED, t)
@@ -439,6 +458,7 @@ class MotionAwarePolicy:
             self.resumed.append(False)
             return self._end_sweep(t, "re-registration failed")
         self._pending_T_mc = T_mc
+        self._pending_quality = bool(est.result.success and est.result.rmse < 2e-3 and est.result.fitness > 0.9)
         self._phase_t = t
         self.log(t, "reregistered", rmse_mm=1e3 * float(est.result.rmse), fitness=float(est.result.fitness))
 
@@ -452,9 +472,16 @@ class MotionAwarePolicy:
             err = e_mc(self.marker_before, marker_after, T_mc)
         self.e_mc_list.append(err)
         self.T_mc_list.append(T_mc)
-        resume = bool(np.isfinite(err) and err < self.config.resume_threshold_m)
-        self.resumed.append(resume)
-        self.log(t, "e_mc", e_mc_mm=1e3 * err, resume=resume)
+        if np.isfinite(err):
+            resume = err < self.config.resume_threshold_m
+            basis = "e_mc"
+        else:
+            # The marker is hidden (case 2: the robot in contact stands between it and the
+            # camera). Ours: resume on the registration's own quality when allowed.
+            resume = self.config.resume_without_marker and self._pending_quality
+            basis = "registration (marker not seen)"
+        self.resumed.append(bool(resume))
+        self.log(t, "e_mc", e_mc_mm=1e3 * err, resume=bool(resume), basis=basis)
         if not resume:
             return self._end_sweep(t, "e_mc above the threshold" if np.isfinite(err) else "marker not seen")
         self.T_base_ct = T_mc @ self.T_base_ct
@@ -466,7 +493,8 @@ class MotionAwarePolicy:
         self.sweep += 1
         self.s = self._break_s
         self._last_frame_pos = None
-        p0, R0, _ = self._pose_at(self.s)
+        self._resume_pose = T_mc @ self._break_pose
+        p0, R0 = self._start_pose()
         hover = p0 - HOVER_M * R0[:, 2]
         self._segment = Segment(self._target[0], self._target[1], hover, R0, t)
         self.trigger.reset()
@@ -507,20 +535,16 @@ class MotionAwarePolicy:
             moved = [out[i] for i in before]
             if method == "fine" and len(after) > 0:
                 la, fi = before[-1], after[0]
-                c_be = self._junction_centroid(before[::-1][:JUNCTION_CENTROIDS])
-                c_af = self._junction_centroid(after[:JUNCTION_CENTROIDS])
+                # the junction frames' own centroids, as in Eq. 9 (the vessel drifts across the
+                # image along the path: a median over neighbours would compare other slices)
+                c_be = self._centroid(self.frames[la])
+                c_af = self._centroid(self.frames[fi])
                 moved = fine_adjustment(moved, T_mc, out[la], out[fi], c_be, c_af)
             else:
                 moved = registration_poses(moved, T_mc)
             for i, T in zip(before, moved):
                 out[i] = T
         return out
-
-    def _junction_centroid(self, indices):
-        """Median vessel centroid (u, v) over a few frames at a junction (ours: one frame's
-        centroid, as in Eq. 9, carries that frame's segmentation noise)."""
-        cs = [c for c in (self._centroid(self.frames[i]) for i in indices) if c is not None]
-        return np.median(np.array(cs), axis=0) if cs else None
 
     @staticmethod
     def _centroid(frame: TrackedFrame):
