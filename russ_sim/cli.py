@@ -2,6 +2,7 @@
 
     russ-sim run [--seed S] [--out DIR] [--task T] [--case 1|2]   main job: one motion-aware episode
     russ-sim press-slide [--seed S]       twin-core check: press and slide the probe on the phantom
+    russ-sim bench --out FILE.json        component timings (ms, median) with machine and settings
     russ-sim train-seg --variant arm|forearm [--out FILE]   train the arm UNet-VGG16 on renders
     russ-sim train-bmode [--out FILE]     train the B-mode vessel U-Net on rendered sweeps
     russ-sim eval-seg [--n N] [--seed S]  Table I on held-out renders: Dice, ms/image, both variants
@@ -236,6 +237,20 @@ def cmd_eval_trigger(args: argparse.Namespace) -> int:
     return 0 if ok else 1
 
 
+def cmd_bench(args: argparse.Namespace) -> int:
+    from russ_sim.bench.timings import write_bench
+
+    rep = write_bench(Path(args.out), repeats=args.repeats)
+    t = rep["timings_ms_median"]
+    width = max(len(k) for k in t)
+    print(f"russ-sim bench: median of {args.repeats} calls, 1 torch thread, load {rep['machine']['load_average_1min']:.1f}")
+    for k, v in t.items():
+        unit = "x" if k.endswith("speedup") else "ms"
+        print(f"  {k:<{width}}  {v:9.2f} {unit}")
+    print(f"  wrote {args.out}")
+    return 0
+
+
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(prog="russ-sim", description="russ_sim: robotic ultrasound digital twin")
     sub = ap.add_subparsers(dest="command", required=True, metavar="COMMAND")
@@ -249,6 +264,10 @@ def main(argv: list[str] | None = None) -> int:
     run.add_argument("--no-record", action="store_true", help="skip the Rerun recording")
     run.add_argument("--quiet", action="store_true", help="no progress bar")
     run.set_defaults(func=cmd_run)
+    bn = sub.add_parser("bench", help="component timings (ms, median) with the machine and settings, as JSON")
+    bn.add_argument("--out", required=True, help="JSON file to write")
+    bn.add_argument("--repeats", type=int, default=10, help="calls timed per component (default 10)")
+    bn.set_defaults(func=cmd_bench)
     ps = sub.add_parser("press-slide", help="twin-core check: press 5 N and slide 100 mm, force/tracking figures")
     ps.add_argument("--seed", type=int, default=0, help="random seed of the start station (default 0)")
     ps.add_argument("--out", type=str, default=None, help="folder for press_slide.json (optional)")

@@ -91,7 +91,7 @@ def run_episode(seed: int = 0, config: TaskConfig | None = None, out_dir: Path |
     if progress:
         from tqdm import tqdm
 
-        bar = tqdm(total=round(limit, 1), unit="sim s", desc="episode", leave=False)
+        bar = tqdm(total=round(limit, 1), unit="sim s", desc="episode", leave=False, mininterval=0.5)
     terminated = truncated = False
     while not policy.done and not (terminated or truncated) and obs["time"][0] < limit:
         n_frames = len(policy.frames)
@@ -110,9 +110,8 @@ def run_episode(seed: int = 0, config: TaskConfig | None = None, out_dir: Path |
         trace["vessel_in_view"].append(info["vessel_in_view"])
         trace["moving"].append(info["phantom_moving"])
         if bar is not None and len(trace["time"]) % 10 == 0:
-            bar.n = round(t, 1)
-            bar.set_postfix_str(policy.phase.value)
-            bar.refresh()
+            bar.update(round(t, 1) - bar.n)
+            bar.set_postfix_str(policy.phase.value, refresh=False)
     if bar is not None:
         bar.close()
     sim_time = float(obs["time"][0])
@@ -146,8 +145,7 @@ def _phantom_x(point: np.ndarray, pose7: np.ndarray) -> float:
 
 def _summary(seed, config, env, policy, log, us_gt, sim_time, wall_loop, wall_total, terminated) -> dict:
     from russ_sim.compounding import STITCH_METHODS, junction_gap, offsets_from_centerline, vessel_points
-    from russ_sim.transforms import invert, make_transform
-    from russ_sim.policy.motion_aware import _mat
+    from russ_sim.transforms import invert
 
     moves = env.unwrapped._moves if hasattr(env, "unwrapped") else env._moves
     t = log["time"]

@@ -1,0 +1,108 @@
+"""Component timings of the pipeline (`russ-sim bench`): ms per call, median of repeated
+calls after a warm-up, on the machine and settings reported with them."""
+
+from __future__ import annotations
+
+import json
+import os
+import platform
+import tempfile
+import time
+from pathlib import Path
+
+import numpy as np
+
+
+def _median_ms(fn, repeats: int) -> float:
+    fn()
+    t = []
+    for _ in range(repeats):
+        t0 = time.perf_counter()
+        fn()
+        t.append(time.perf_counter() - t0)
+    return float(np.median(t) * 1e3)
+
+
+def component_timings(repeats: int = 10) -> dict:
+    import torch
+
+    from russ_sim.bench.episode import hand_eye
+    from russ_sim.envs.scan_env import ScanEnv
+    from russ_sim.perception import load_arm_segmenter, load_vessel_segmenter
+    from russ_sim.policy.motion_aware import _rotvec
+    from russ_sim.registration import camera_cloud, reregister
+    from russ_sim.registration.ct import register_ct
+    from russ_sim.sensors.confidence import confidence_map
+
+    torch.set_num_threads(1)
+    env = ScanEnv("static_scan")
+    obs, _ = env.reset(seed=0)
+    m, d = env.model, env.data
+    out: dict[str, float] = {}
+    pose = obs["probe_pose"]
+    hold = np.concatenate([pose[:3], _rotvec(_quat_to_mat(pose[3:])), [0.0]])
+    out["env_step_no_render_ms"] = _median_ms(lambda: env.loop.step(env._target_from_action(hold), 1), repeats * 10)
+    out["camera_rgbd_512x384_ms"] = _median_ms(lambda: env.camera.capture(d, np.random.default_rng(0)), repeats)
+    out["camera_still_1536x1152_ms"] = _median_ms(lambda: env.still_camera.capture(d, np.random.default_rng(0)), max(3, repeats // 3))
+    frame = env.camera.capture(d, np.random.default_rng(0))
+    # B-mode with the probe on the arm (placed kinematically above the artery is enough for timing)
+    from russ_sim.bench.contact import approach, phantom_pose, probe_down_quat, skin_point
+    from russ_sim.phantom import ArmPhantom
+
+    R, p = phantom_pose(m, d)
+    ph = ArmPhantom()
+    centre = ph.artery_centerline(np.array([-0.12]))[0]
+    approach(env.loop, skin_point(ph, R, p, -0.12, centre[1]), probe_down_quat(R), 5.0)
+    bmode = env.ultrasound.render(d).image
+    out["bmode_ms"] = _median_ms(lambda: env.ultrasound.render(d), repeats)
+    out["confidence_fast_ms"] = _median_ms(lambda: confidence_map(bmode), max(3, repeats // 3))
+    out["confidence_exact_ms"] = _median_ms(lambda: confidence_map(bmode, method="exact"), 3)
+    seg = load_arm_segmenter()
+    vessel = load_vessel_segmenter()
+    out["arm_segmentation_ms"] = _median_ms(lambda: seg(frame.rgb), repeats)
+    out["vessel_segmentation_ms"] = _median_ms(lambda: vessel(bmode), repeats)
+    T_base_camera = hand_eye()[0]
+    reset = ScanEnv("static_scan")  # robot parked: the arm seen whole, as the policy registers it
+    o2, _ = reset.reset(seed=0)
+    arm2 = load_arm_segmenter()(o2["rgb"])
+    out["camera_cloud_ms"] = _median_ms(lambda: camera_cloud(o2["depth"], reset.camera_intrinsics, arm2, T_base_camera), repeats)
+    cloud = camera_cloud(o2["depth"], reset.camera_intrinsics, arm2, T_base_camera)
+    out["ct_registration_ms"] = _median_ms(lambda: register_ct(cloud), 2)
+    ct = register_ct(cloud)
+    out["reregistration_ms"] = _median_ms(lambda: reregister(cloud, ct.T_base_ct), max(3, repeats // 2))
+    reset.close()
+    env.close()
+    out["confidence_fast_vs_exact_speedup"] = out["confidence_exact_ms"] / out["confidence_fast_ms"]
+    return out
+
+
+def _quat_to_mat(q):
+    from russ_sim.policy.motion_aware import _mat
+
+    return _mat(q)
+
+
+def write_bench(path: Path, repeats: int = 10) -> dict:
+    import mujoco
+    import torch
+
+    t = component_timings(repeats)
+    report = {
+        "timings_ms_median": t,
+        "settings": {"repeats": repeats, "torch_threads": 1, "camera": "512x384", "bmode": "375x550",
+                     "confidence_tol": 1e-6},
+        "machine": {"cpu_count": os.cpu_count(), "platform": platform.platform(), "python": platform.python_version(),
+                    "mujoco": mujoco.__version__, "torch": torch.__version__,
+                    "load_average_1min": os.getloadavg()[0]},
+    }
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fd, tmp = tempfile.mkstemp(dir=path.parent, suffix=".tmp")
+    try:
+        with os.fdopen(fd, "w") as f:
+            json.dump(report, f, indent=2)
+        os.replace(tmp, path)
+    except BaseException:
+        Path(tmp).unlink(missing_ok=True)
+        raise
+    return report
