@@ -10,6 +10,7 @@ from russ_sim.planning import (
     map_trajectory,
     plan_trajectory,
     project_to_skin,
+    skin_normals,
 )
 from russ_sim.transforms import apply, make_transform
 
@@ -53,6 +54,32 @@ def test_project_to_skin_lands_on_the_surface():
         project_to_skin(key, skin, z_rule="median")
 
 
+def test_skin_normals_follow_a_curved_bump():
+    """A 4 mm bump of sigma 7 mm (near the phantom's sharpest: 4 mm, sigma 6–18 mm) sampled
+    every ~2.7 mm, each sample carrying the normal of a coarse facet (its cell's chord): the
+    fitted normal at arbitrary points stays within 1° of the analytic one, with and without
+    normals (the neighbours' mean facet normal misses by up to 3.3°)."""
+    rng = np.random.default_rng(0)
+    h = lambda x, y: 0.07 + 0.004 * np.exp(-(x ** 2 + y ** 2) / (2 * 0.007 ** 2))
+    g = np.arange(-0.03, 0.0301, 0.0027)
+    X, Y = np.meshgrid(g, g)
+    x, y = X.ravel() + rng.uniform(-6e-4, 6e-4, X.size), Y.ravel() + rng.uniform(-6e-4, 6e-4, X.size)
+    skin = np.column_stack([x, y, h(x, y)])
+    e = 1.25e-3  # facet-like normals: finite differences over a 2.5 mm cell
+    facet = np.column_stack([-(h(x + e, y) - h(x - e, y)) / (2 * e), -(h(x, y + e) - h(x, y - e)) / (2 * e), np.ones_like(x)])
+    facet /= np.linalg.norm(facet, axis=1, keepdims=True)
+    q = rng.uniform(-0.015, 0.015, (40, 2))
+    qp = np.column_stack([q, h(q[:, 0], q[:, 1])])
+    d = 1e-6
+    true = np.column_stack([-(h(q[:, 0] + d, q[:, 1]) - h(q[:, 0] - d, q[:, 1])) / (2 * d),
+                            -(h(q[:, 0], q[:, 1] + d) - h(q[:, 0], q[:, 1] - d)) / (2 * d), np.ones(len(q))])
+    true /= np.linalg.norm(true, axis=1, keepdims=True)
+    for normals in (facet, None):
+        n = skin_normals(qp, skin, normals, k=5)
+        assert np.allclose(np.linalg.norm(n, axis=1), 1.0) and np.all(n[:, 2] > 0)
+        assert np.degrees(np.arccos(np.clip(np.sum(n * true, axis=1), -1, 1))).max() < 1.0
+
+
 @pytest.fixture(scope="module")
 def true_template():
     """The template placed with the TRUE phantom pose: isolates planning from registration."""
@@ -67,7 +94,8 @@ def test_planned_path_follows_the_true_artery_on_the_skin(true_template):
     traj = plan_trajectory(art, skin, normals)
     err = rx.path_error(traj.positions, traj.rotations[:, :, 2], T_base_phantom)
     assert err.lateral_mean < 2e-3 and err.lateral_max < 3e-3
-    assert err.normal_mean_deg < 3.0
+    assert err.normal_max_deg < 3.0  # every pose's z_p within 3° of the true skin normal (issue 5)
+    assert err.normal_mean_deg < 1.0
     # Evenly spaced and long: the artery is 440 mm.
     steps = np.linalg.norm(np.diff(traj.positions, axis=0), axis=1)
     assert np.abs(steps - 0.002).max() < 0.5e-3

@@ -11,7 +11,9 @@
    point, the nearest skin points to a point that high lie between the artery and the
    crest (~3 mm off for a 7 mm lateral artery offset). `z_rule="global"` keeps the paper's.
 3. Smooth, evenly spaced key points (a smoothing spline through them, resampled by arc
-   length), a surface normal at each from its skin neighbours (PCA), and a probe pose:
+   length), a surface normal at each from its skin neighbours — **(ours)** a local cubic
+   height-field fit over ~3 point spacings, not the neighbours' mean facet normal, which
+   misses by up to 4.5° on the curved skin — and a probe pose:
    z_p along the inward normal, x_p along the path (so the image plane Y–Z cuts the
    artery transversally), y_p = z_p × x_p.
 All in the base frame {b}; the table is horizontal (+z_b up).
@@ -89,23 +91,70 @@ def project_to_skin(centers: np.ndarray, skin_points: np.ndarray, k: int = K_ST,
     return skin[idx].mean(axis=1)
 
 
+FIT_SPACINGS = 3.0  # surface-fit radius in units of the skin cloud's median point spacing
+_MIN_FIT_POINTS = {3: 12, 2: 8, 1: 3}  # points a cubic / quadratic / plane fit needs (10, 6, 3 coefficients)
+
+
+def _cubic_fit_normal(q: np.ndarray, nb: np.ndarray, n: np.ndarray, radius: float, iters: int = 2) -> np.ndarray:
+    """Unit normal at q of a local height field w(u, v) (cubic, or quadratic / plane when few
+    points) fitted by weighted least squares to the neighbours `nb`, in the tangent frame of
+    the seed normal `n`; the frame is re-centred on the new normal `iters` times. Gaussian
+    row scale exp(-rho² / (2 (radius/2)²)): the nearest points count most."""
+    for _ in range(iters):
+        a = np.array([1.0, 0.0, 0.0]) if abs(n[0]) < 0.9 else np.array([0.0, 1.0, 0.0])
+        t1 = a - (a @ n) * n
+        t1 /= np.linalg.norm(t1)
+        t2 = np.array([n[1] * t1[2] - n[2] * t1[1], n[2] * t1[0] - n[0] * t1[2], n[0] * t1[1] - n[1] * t1[0]])
+        d = (nb - q) / radius  # unit-free: a well-conditioned design matrix
+        u, v, w = d @ t1, d @ t2, d @ n
+        order = next((o for o in (3, 2, 1) if len(nb) >= _MIN_FIT_POINTS[o]), 0)
+        if order == 0:
+            break
+        A = np.column_stack([u ** (o - j) * v ** j for o in range(order + 1) for j in range(o + 1)])
+        sw = np.exp(-2.0 * (u * u + v * v))  # = exp(-rho² / (2 (radius/2)²)) in metres
+        c = np.linalg.lstsq(A * sw[:, None], w * sw, rcond=None)[0]
+        g = np.array([-c[1], -c[2], 1.0])  # columns 1, 2 are u, v: the gradient at q
+        g /= np.linalg.norm(g)
+        n = g[0] * t1 + g[1] * t2 + g[2] * n
+    return n
+
+
 def skin_normals(points: np.ndarray, skin_points: np.ndarray, skin_point_normals: np.ndarray | None = None,
-                 k: int = 20) -> np.ndarray:
-    """Outward (+z-facing) unit normals at `points` from their k nearest skin points: the
-    mean of those points' own normals when the skin cloud carries them (the template's
-    come from the mesh), else the PCA plane of the points."""
+                 k: int = 20, radius: float | None = None) -> np.ndarray:
+    """Outward (+z-facing) unit normals at `points` of the surface the skin cloud samples.
+
+    A seed normal from the k nearest skin points (the mean of their own normals when the
+    cloud carries them, else their PCA plane) sets a tangent frame; a cubic height field
+    fitted to the skin points within `radius` of the point gives the normal at the point
+    itself (**ours**). `radius` defaults to FIT_SPACINGS × the median spacing of the skin
+    points around `points` (~8 mm for the 12k-point template: 14–24 points; a quadratic
+    over them is biased by degrees on the bumps, a cubic is not). The template's own
+    normals are those of the mesh facets (2.5 mm rings): their neighbour mean misses the
+    true normal by up to ~4.5° where bumps curve the skin (~6°/mm); the fit stays within
+    ~1° on the twin's phantom."""
     skin = as_points(skin_points, "skin_points")
-    _, idx = cKDTree(skin).query(np.asarray(points, float), k=min(k, len(skin)))
-    out = np.empty((len(points), 3))
+    pts = np.atleast_2d(np.asarray(points, float))
+    tree = cKDTree(skin)
+    _, idx = tree.query(pts, k=min(k, len(skin)))
+    idx = idx.reshape(len(pts), -1)
     if skin_point_normals is not None:
-        n = np.asarray(skin_point_normals, float)[idx].mean(axis=1)
-        n /= np.linalg.norm(n, axis=1, keepdims=True)
-        return np.where(n[:, 2:3] < 0, -n, n)
-    for i, nb in enumerate(idx):
-        q = skin[nb] - skin[nb].mean(axis=0)
-        n = np.linalg.svd(q, full_matrices=False)[2][-1]
-        out[i] = n if n[2] > 0 else -n
-    return out
+        seed = np.asarray(skin_point_normals, float)[idx].mean(axis=1)
+        seed /= np.linalg.norm(seed, axis=1, keepdims=True)
+    else:
+        seed = np.empty((len(pts), 3))
+        for i, nb in enumerate(idx):
+            seed[i] = np.linalg.svd(skin[nb] - skin[nb].mean(axis=0), full_matrices=False)[2][-1]
+    if radius is None:
+        near = np.unique(idx)
+        spacing = np.median(tree.query(skin[near], k=2)[0][:, 1]) if len(skin) > 1 else 0.0
+        radius = FIT_SPACINGS * spacing
+    if not radius > 0:
+        out = seed
+    else:
+        out = np.array([_cubic_fit_normal(q, skin[tree.query_ball_point(q, radius)], n, radius)
+                        for q, n in zip(pts, seed)])
+    out /= np.linalg.norm(out, axis=1, keepdims=True)
+    return np.where(out[:, 2:3] < 0, -out, out)
 
 
 def probe_rotations(tangents: np.ndarray, normals: np.ndarray) -> np.ndarray:
