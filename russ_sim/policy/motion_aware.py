@@ -125,7 +125,13 @@ class MotionAwarePolicy:
         self.dt = control_dt
         self.skin_template = skin_template()
         self.artery_template = artery_template()
-        self._trigger_config = MotionTriggerConfig(lag_frames=config.dice_lag_frames, threshold=config.dice_threshold)
+        fps = 1.0 / (config.camera_every * control_dt)
+        # A stop needs ~0.1 s of low scores (≥ 2 frames) and the robot's mask grown by 3 % of
+        # the width: the probe sliding over the arm flickers single slices (measured in the
+        # main job after large rotations: false stops with 2 frames and 2 %).
+        self._trigger_config = MotionTriggerConfig(
+            lag_frames=config.dice_lag_frames, threshold=config.dice_threshold,
+            consecutive=max(2, round(0.1 * fps)), robot_margin=0.03)
         self.trigger = MotionTrigger(segmenter, self._trigger_config)
         self.reset()
 
