@@ -3,7 +3,6 @@
 errors, backends, the B-mode vessel centroid, and the motion trigger on a noisy scene with
 the robot sweeping over the arm."""
 
-import mujoco
 import numpy as np
 import pytest
 import torch
