@@ -71,6 +71,7 @@ class TaskConfig:
     confidence_correction: bool = True
     confidence_every_s: float = 0.5  # confidence map / Eq. 4 rate while scanning
     correction_threshold_deg: float = 3.0  # |θ_c| below this is left alone
+    plan_tilt_error_deg: float = 0.0  # experiment knob: every planned pose tilted in-plane by this (a wrong normal)
     n_update: int = 5  # N_up, poses Eq. 5 spreads a correction over
     max_correction_deg: float = 10.0  # one θ_c is clipped to this (ours: the paper shows ~10°)
     max_roll_deg: float = 15.0  # the accumulated in-plane correction of any pose stays within this

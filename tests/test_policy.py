@@ -71,3 +71,18 @@ def test_episode_with_a_random_move(seed, case, monkeypatch):
         return _mat(pose[3:]).T @ (f.T_base_probe[:3, 3] - pose[:3])
 
     assert np.linalg.norm(in_phantom(first) - in_phantom(last)) < 0.003
+
+
+@pytest.mark.slow
+def test_confidence_correction_keeps_the_vessel_in_view():
+    """Ablation (paper Fig. 10): a plan tilted 22° in-plane lifts one edge of the probe; the
+    Eq. 4–5 correction turns it back, so the vessel is fully in view for longer."""
+    fractions = {}
+    for corr in (False, True):
+        cfg = load_task("fast_scan", moves=0, confidence_correction=corr, sweep_start_m=0.05, sweep_length_m=0.12,
+                        plan_tilt_error_deg=22.0)
+        s = run_episode(seed=0, config=cfg, progress=False, record=False).summary
+        assert s["sweep_complete"]
+        fractions[corr] = s["vessel_in_view_fraction"]
+        assert (s["confidence_corrections"] > 0) == corr
+    assert fractions[True] > fractions[False], fractions

@@ -232,7 +232,10 @@ class MotionAwarePolicy:
         if keep.sum() < 2:
             raise ValueError(f"sweep_start_m={c.sweep_start_m} / sweep_length_m={c.sweep_length_m} leave no path "
                              f"(planned length {tr.arc_length[-1]:.3f} m)")
-        tr = type(tr)(tr.positions[keep], tr.rotations[keep], tr.normals[keep], tr.arc_length[keep] - tr.arc_length[keep][0])
+        rot = tr.rotations[keep]
+        if c.plan_tilt_error_deg:  # the ablation's deliberately wrong in-plane tilt
+            rot = rot @ _rot_x(np.radians(c.plan_tilt_error_deg))
+        tr = type(tr)(tr.positions[keep], rot, tr.normals[keep], tr.arc_length[keep] - tr.arc_length[keep][0])
         self.trajectory = tr
         self.roll = np.zeros(len(self.trajectory.positions))
         self.planned_length = float(self.trajectory.arc_length[-1])
