@@ -86,3 +86,24 @@ def test_confidence_correction_keeps_the_vessel_in_view():
         fractions[corr] = s["vessel_in_view_fraction"]
         assert (s["confidence_corrections"] > 0) == corr
     assert fractions[True] > fractions[False], fractions
+
+
+def _close(a, b):
+    if isinstance(a, dict):
+        return a.keys() == b.keys() and all(_close(a[k], b[k]) for k in a)
+    if isinstance(a, (list, tuple)):
+        return len(a) == len(b) and all(_close(x, y) for x, y in zip(a, b))
+    if isinstance(a, float) and isinstance(b, float):
+        return a == b or abs(a - b) <= 1e-9 * max(abs(a), abs(b))
+    return a == b
+
+
+def test_same_seed_same_summary():
+    """Two runs of the same seeded (short) episode give the same summary, wall time aside
+    (to 1e-9: Open3D's multithreaded sums may differ in the last bits)."""
+    cfg = load_task("fast_scan", sweep_length_m=0.02, moves=0)
+    a, b = (run_episode(seed=4, config=cfg, progress=False, record=False, max_sim_s=3.0).summary for _ in range(2))
+    for s in (a, b):
+        for k in ("wall_time_s", "real_time_factor", "hand_eye_error_mm", "hand_eye_residual_mm"):
+            s.pop(k)
+    assert _close(a, b), (a, b)
