@@ -129,9 +129,11 @@ class MotionAwarePolicy:
         # A stop needs ~0.1 s of low scores (≥ 2 frames) and the robot's mask grown by 3 % of
         # the width: the probe sliding over the arm flickers single slices (measured in the
         # main job after large rotations: false stops with 2 frames and 2 %).
+        # The trigger's 3-frame average is tuned at 30 fps (0.1 s); keep it at ~0.1 s.
         self._trigger_config = MotionTriggerConfig(
             lag_frames=config.dice_lag_frames, threshold=config.dice_threshold,
-            consecutive=max(2, round(0.1 * fps)), robot_margin=0.03)
+            consecutive=max(2, round(0.1 * fps)), robot_margin=0.03,
+            average_frames=max(1, round(0.1 * fps)))
         self.trigger = MotionTrigger(segmenter, self._trigger_config)
         self.reset()
 
