@@ -26,9 +26,8 @@ from russ_sim.registration import (
     camera_cloud,
     detect_marker,
     skin_template,
-    twin_model,
 )
-from russ_sim.scene import reset_to_home
+from russ_sim.scene import build_model, reset_to_home
 from russ_sim.sensors.camera import SEG_CLASSES, CameraConfig, RGBDCamera, camera_pose
 from russ_sim.transforms import apply, invert, make_transform
 
@@ -49,7 +48,7 @@ class Rig:
     data: mujoco.MjData = field(init=False)
 
     def __post_init__(self) -> None:
-        self.model = twin_model()
+        self.model = build_model()
         self.data = mujoco.MjData(self.model)
         reset_to_home(self.model, self.data)
         self.rng = np.random.default_rng(self.seed)

@@ -5,14 +5,14 @@ import numpy as np
 import pytest
 from gymnasium.utils.env_checker import check_env
 
-from russ_sim.envs.scan_env import _rotvec_from_quat
+from russ_sim.transforms import quat_to_rotvec
 
 IDS = ["russ_sim/MotionAwareScan-v0", "russ_sim/StaticScan-v0"]
 
 
 def _hold_action(obs, force=0.0):
     pose = obs["probe_pose"]
-    return np.concatenate([pose[:3], _rotvec_from_quat(pose[3:]), [force]])
+    return np.concatenate([pose[:3], quat_to_rotvec(pose[3:]), [force]])
 
 
 @pytest.mark.parametrize("env_id", IDS)
@@ -112,7 +112,7 @@ def test_safety_stop_ends_the_episode_and_step_after_it_raises():
     R, p = phantom_pose(u.model, u.data)
     point = skin_point(ArmPhantom(), R, p, -0.12, 0.0)
     q = probe_down_quat(R)
-    a = np.concatenate([point - np.array([0, 0, 0.01]), _rotvec_from_quat(q), [5.0]])
+    a = np.concatenate([point - np.array([0, 0, 0.01]), quat_to_rotvec(q), [5.0]])
     terminated = False
     for _ in range(600):
         obs, _, terminated, truncated, info = env.step(a)

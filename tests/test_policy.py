@@ -7,6 +7,7 @@ import pytest
 
 from russ_sim.bench.episode import GROUND_TRUTH_INFO, policy_info, run_episode
 from russ_sim.config import load_task
+from russ_sim.transforms import quat_to_mat
 
 
 class GroundTruthGuard(dict):
@@ -66,9 +67,7 @@ def test_episode_with_a_random_move(seed, case, monkeypatch):
 
     def in_phantom(f):
         pose = log["phantom"][int(np.argmin(np.abs(log["time"] - f.time)))]
-        from russ_sim.policy.motion_aware import _mat
-
-        return _mat(pose[3:]).T @ (f.T_base_probe[:3, 3] - pose[:3])
+        return quat_to_mat(pose[3:]).T @ (f.T_base_probe[:3, 3] - pose[:3])
 
     assert np.linalg.norm(in_phantom(first) - in_phantom(last)) < 0.003
 

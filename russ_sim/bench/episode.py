@@ -129,18 +129,18 @@ def run_episode(seed: int = 0, config: TaskConfig | None = None, out_dir: Path |
 
 def _true_centerline(pose7: np.ndarray, n: int = 4000) -> np.ndarray:
     from russ_sim.phantom import ArmPhantom
-    from russ_sim.policy.motion_aware import _mat
+    from russ_sim.transforms import quat_to_mat
 
     ph = ArmPhantom()
     half = ph.params.artery_length / 2
     pts = ph.artery_centerline(np.linspace(-half, half, n))
-    return pts @ _mat(pose7[3:]).T + pose7[:3]
+    return pts @ quat_to_mat(pose7[3:]).T + pose7[:3]
 
 
 def _phantom_x(point: np.ndarray, pose7: np.ndarray) -> float:
-    from russ_sim.policy.motion_aware import _mat
+    from russ_sim.transforms import quat_to_mat
 
-    return float(_mat(pose7[3:])[:, 0] @ (point - pose7[:3]))
+    return float(quat_to_mat(pose7[3:])[:, 0] @ (point - pose7[:3]))
 
 
 def _summary(seed, config, env, policy, log, us_gt, sim_time, wall_loop, wall_total, terminated) -> dict:

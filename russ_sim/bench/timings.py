@@ -27,9 +27,9 @@ def component_timings(repeats: int = 10) -> dict:
     import torch
 
     from russ_sim.bench.episode import hand_eye
+    from russ_sim.transforms import quat_to_rotvec
     from russ_sim.envs.scan_env import ScanEnv
     from russ_sim.perception import load_arm_segmenter, load_vessel_segmenter
-    from russ_sim.policy.motion_aware import _rotvec
     from russ_sim.registration import camera_cloud, reregister
     from russ_sim.registration.ct import register_ct
     from russ_sim.sensors.confidence import confidence_map
@@ -40,7 +40,7 @@ def component_timings(repeats: int = 10) -> dict:
     m, d = env.model, env.data
     out: dict[str, float] = {}
     pose = obs["probe_pose"]
-    hold = np.concatenate([pose[:3], _rotvec(_quat_to_mat(pose[3:])), [0.0]])
+    hold = np.concatenate([pose[:3], quat_to_rotvec(pose[3:]), [0.0]])
     out["env_step_no_render_ms"] = _median_ms(lambda: env.loop.step(env._target_from_action(hold), 1), repeats * 10)
     out["camera_rgbd_512x384_ms"] = _median_ms(lambda: env.camera.capture(d, np.random.default_rng(0)), repeats)
     out["camera_still_1536x1152_ms"] = _median_ms(lambda: env.still_camera.capture(d, np.random.default_rng(0)), max(3, repeats // 3))
@@ -77,7 +77,7 @@ def component_timings(repeats: int = 10) -> dict:
 
 
 def _quat_to_mat(q):
-    from russ_sim.policy.motion_aware import _mat
+    from russ_sim.transforms import quat_to_mat as _mat
 
     return _mat(q)
 

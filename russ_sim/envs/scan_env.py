@@ -26,29 +26,11 @@ from russ_sim.envs.moves import PlanarPose, PhantomMove, pose_at, sample_moves
 from russ_sim.scene import build_model, park_robot, reset_to_home
 from russ_sim.sensors import CameraConfig, RGBDCamera, UltrasoundProbe
 from russ_sim.sensors.ultrasound import UltrasoundConfig
+from russ_sim.transforms import mat_to_quat, rotvec_to_quat, yaw_quat
 
 WORKSPACE_LOW = np.array([-1.2, -1.2, -0.2])  # m, {b}: the reach of the arm (0.82 m + tool) and a margin
 WORKSPACE_HIGH = np.array([1.2, 1.2, 1.5])
 IN_CONTACT_N = 0.5  # contact force above which the probe counts as touching
-
-
-def _quat_from_rotvec(v: np.ndarray) -> np.ndarray:
-    q = np.empty(4)
-    angle = float(np.linalg.norm(v))
-    if angle < 1e-12:
-        return np.array([1.0, 0.0, 0.0, 0.0])
-    mujoco.mju_axisAngle2Quat(q, v / angle, angle)
-    return q
-
-
-def _rotvec_from_quat(q: np.ndarray) -> np.ndarray:
-    v = np.empty(3)
-    mujoco.mju_quat2Vel(v, q, 1.0)
-    return v
-
-
-def _yaw_quat(yaw: float) -> np.ndarray:
-    return np.array([np.cos(yaw / 2), 0.0, 0.0, np.sin(yaw / 2)])
 
 
 class ScanEnv(gym.Env):
@@ -127,9 +109,8 @@ class ScanEnv(gym.Env):
 
     def probe_pose(self) -> np.ndarray:
         """(7,) probe position (m) and quaternion wxyz in {b}, from the robot's kinematics."""
-        q = np.empty(4)
-        mujoco.mju_mat2Quat(q, self.data.site_xmat[self._probe_site])
-        return np.concatenate([self.data.site_xpos[self._probe_site], q])
+        return np.concatenate([self.data.site_xpos[self._probe_site],
+                               mat_to_quat(self.data.site_xmat[self._probe_site].reshape(3, 3))])
 
     def phantom_pose(self) -> np.ndarray:
         """Ground truth (7,) pose of the phantom body in {b}."""
@@ -200,7 +181,7 @@ class ScanEnv(gym.Env):
 
     def _set_phantom(self, pose: PlanarPose) -> None:
         self.data.mocap_pos[self._mocap] = (pose.x, pose.y, self._z_phantom)
-        self.data.mocap_quat[self._mocap] = _yaw_quat(pose.yaw)
+        self.data.mocap_quat[self._mocap] = yaw_quat(pose.yaw)
 
     def _physics_hook(self, d: mujoco.MjData) -> None:
         pose, _ = pose_at(self._moves, self._initial, d.time + self.model.opt.timestep)
@@ -220,7 +201,7 @@ class ScanEnv(gym.Env):
             a = np.clip(a, -1.0, 1.0)  # the delta space documents clipping
             prev = self._last_target
             pos = prev.position + c.delta_translation_m * a[:3]
-            dq = _quat_from_rotvec(c.delta_rotation_rad * a[3:6])
+            dq = rotvec_to_quat(c.delta_rotation_rad * a[3:6])
             quat = np.empty(4)
             mujoco.mju_mulQuat(quat, dq, prev.quat)
             force = float(np.clip(prev.force + c.delta_force_n * a[6], 0.0, c.max_force_n))
@@ -231,7 +212,7 @@ class ScanEnv(gym.Env):
             bad = [i for i in range(7) if not low[i] <= a[i] <= high[i]]
             raise ValueError(f"action outside the action space at index {bad}: {a[bad]} not in "
                              f"[{low[bad]}, {high[bad]}] (position m in {{b}}, rotation vector rad, force N)")
-        return Target(a[:3].copy(), _quat_from_rotvec(a[3:6]), float(a[6]))
+        return Target(a[:3].copy(), rotvec_to_quat(a[3:6]), float(a[6]))
 
     def _sense(self, force: bool = False) -> None:
         c = self.config

@@ -16,13 +16,12 @@ from __future__ import annotations
 from enum import Enum
 from typing import NamedTuple
 
-import mujoco
 import numpy as np
 
 from russ_sim.compounding import TrackedFrame, fine_adjustment, registration_poses, vessel_centroid_px
 from russ_sim.config import TaskConfig
 from russ_sim.sensors.confidence import confidence_map, correction_angle
-from russ_sim.transforms import invert, make_transform
+from russ_sim.transforms import invert, make_transform, mat_to_rotvec, quat_to_mat, rot_x, rotvec_to_quat
 
 HOVER_M = 0.03  # approach / leave the skin along the normal from this far out
 TRAVEL_SPEED_M_S = 0.2  # free-space moves of the probe
@@ -50,44 +49,18 @@ class Phase(Enum):
     DONE = "done"
 
 
+SEGMENT_NEXT = {Phase.APPROACH: Phase.DESCEND, Phase.RETURN: Phase.DESCEND, Phase.FINISH: Phase.DONE}
+
+
 class Event(NamedTuple):
     time: float
     kind: str
     detail: dict
 
 
-def _quat(R: np.ndarray) -> np.ndarray:
-    q = np.empty(4)
-    mujoco.mju_mat2Quat(q, np.ascontiguousarray(R).ravel())
-    return q
-
-
-def _mat(q: np.ndarray) -> np.ndarray:
-    R = np.empty(9)
-    mujoco.mju_quat2Mat(R, np.asarray(q, float))
-    return R.reshape(3, 3)
-
-
-def _rotvec(R: np.ndarray) -> np.ndarray:
-    v = np.empty(3)
-    mujoco.mju_quat2Vel(v, _quat(R), 1.0)
-    return v
-
-
-def _rot_x(a: float) -> np.ndarray:
-    c, s = np.cos(a), np.sin(a)
-    return np.array([[1.0, 0, 0], [0, c, -s], [0, s, c]])
-
-
 def _slerp_R(Ra: np.ndarray, Rb: np.ndarray, u: float) -> np.ndarray:
     dR = Ra.T @ Rb
-    v = _rotvec(dR)
-    ang = np.linalg.norm(v)
-    if ang < 1e-12:
-        return Ra.copy()
-    q = np.empty(4)
-    mujoco.mju_axisAngle2Quat(q, v / ang, u * ang)
-    return Ra @ _mat(q)
+    return Ra @ quat_to_mat(rotvec_to_quat(u * mat_to_rotvec(dR)))
 
 
 class Segment:
@@ -95,7 +68,7 @@ class Segment:
 
     def __init__(self, p0, R0, p1, R1, t0):
         self.p0, self.R0, self.p1, self.R1, self.t0 = p0, R0, p1, R1, t0
-        ang = np.linalg.norm(_rotvec(R0.T @ R1))
+        ang = np.linalg.norm(mat_to_rotvec(R0.T @ R1))
         self.duration = max(np.linalg.norm(p1 - p0) / TRAVEL_SPEED_M_S, ang / TRAVEL_SPEED_RAD_S, 0.05)
 
     def at(self, t):
@@ -163,7 +136,6 @@ class MotionAwarePolicy:
         self._phase_t = 0.0
         self._still_since = None
         self._last_frame_pos = None
-        self._last_cloud = None
         self.planned_length = 0.0
         self.failure: str | None = None
         self._pending_T_mc = None
@@ -236,7 +208,7 @@ class MotionAwarePolicy:
                              f"(planned length {tr.arc_length[-1]:.3f} m)")
         rot = tr.rotations[keep]
         if c.plan_tilt_error_deg:  # the ablation's deliberately wrong in-plane tilt
-            rot = rot @ _rot_x(np.radians(c.plan_tilt_error_deg))
+            rot = rot @ rot_x(np.radians(c.plan_tilt_error_deg))
         tr = type(tr)(tr.positions[keep], rot, tr.normals[keep], tr.arc_length[keep] - tr.arc_length[keep][0])
         self.trajectory = tr
         self.roll = np.zeros(len(self.trajectory.positions))
@@ -249,8 +221,8 @@ class MotionAwarePolicy:
         i = int(np.clip(np.searchsorted(tr.arc_length, s, side="right") - 1, 0, len(tr.arc_length) - 2))
         u = (s - tr.arc_length[i]) / max(tr.arc_length[i + 1] - tr.arc_length[i], 1e-12)
         p = (1 - u) * tr.positions[i] + u * tr.positions[i + 1]
-        Ra = tr.rotations[i] @ _rot_x(self.roll[i])
-        Rb = tr.rotations[i + 1] @ _rot_x(self.roll[i + 1])
+        Ra = tr.rotations[i] @ rot_x(self.roll[i])
+        Rb = tr.rotations[i + 1] @ rot_x(self.roll[i + 1])
         return p, _slerp_R(Ra, Rb, u), i
 
     def _apply_correction(self, theta: float, index: int) -> None:
@@ -271,7 +243,7 @@ class MotionAwarePolicy:
     def act(self, obs: dict, info: dict | None = None) -> np.ndarray:
         t = float(obs["time"][0])
         pose = obs["probe_pose"]
-        p_now, R_now = pose[:3], _mat(pose[3:])
+        p_now, R_now = pose[:3], quat_to_mat(pose[3:])
         if self._home is None:
             self._home = (p_now.copy(), R_now.copy())
             self._target = (p_now.copy(), R_now.copy(), 0.0)
@@ -289,11 +261,11 @@ class MotionAwarePolicy:
             elif self.T_base_ct is not None and t - self._phase_t > MARKER_WAIT_S:
                 self.log(t, "no_still", reason="no full-resolution still for the marker; e_mc unavailable")
                 self._start_approach(t)
-        elif ph is Phase.APPROACH:
+        elif ph in SEGMENT_NEXT:  # free-space moves: follow the segment, then the next phase
             p, R, arrived = self._segment.at(t)
             self._target = (p, R, 0.0)
             if arrived:
-                self._enter(Phase.DESCEND, t)
+                self._enter(SEGMENT_NEXT[ph], t)
         elif ph is Phase.DESCEND:
             p0, R0 = self._start_pose()
             self._target = (p0, R0, c.scan_force_n)
@@ -339,18 +311,8 @@ class MotionAwarePolicy:
                 self._reregister(obs, info, t)
             elif self._pending_T_mc is not None and (still is not None or t - self._phase_t > MARKER_WAIT_S):
                 self._decide_resume(t, None if still is None else self._marker(still, t))
-        elif ph is Phase.RETURN:
-            p, R, arrived = self._segment.at(t)
-            self._target = (p, R, 0.0)
-            if arrived:
-                self._enter(Phase.DESCEND, t)
-        elif ph is Phase.FINISH:
-            p, R, arrived = self._segment.at(t)
-            self._target = (p, R, 0.0)
-            if arrived:
-                self._enter(Phase.DONE, t)
         p, R, f = self._target
-        return np.concatenate([p, _rotvec(R), [f]])
+        return np.concatenate([p, mat_to_rotvec(R), [f]])
 
     def _register_initial(self, obs, info, t) -> None:
         from russ_sim.registration import register_ct
@@ -367,7 +329,6 @@ class MotionAwarePolicy:
         self.T_base_ct = reg.T_base_ct
         if self.config.oracle_transform:
             self.T_base_ct = self._true_T_base_ct(info)
-        self._last_cloud = cloud
         self._plan(self.T_base_ct)
         self.s = 0.0
         self._phase_t = t
@@ -521,7 +482,7 @@ class MotionAwarePolicy:
         if info is None or "phantom_pose" not in info:
             raise ValueError("oracle_transform needs info['phantom_pose'] (ground truth) from the env")
         pp = info["phantom_pose"]
-        return make_transform(_mat(pp[3:]), pp[:3])
+        return make_transform(quat_to_mat(pp[3:]), pp[:3])
 
     # --- stitching -----------------------------------------------------------------
 

@@ -30,8 +30,6 @@ from russ_sim.registration.motion import MotionEstimate, reregister
 from russ_sim.registration.scenes import (
     Chessboard,
     chessboard_spec,
-    outward_skin,
-    twin_model,
 )
 
 __all__ = [
@@ -54,11 +52,9 @@ __all__ = [
     "crop_principal",
     "detect_marker",
     "e_mc",
-    "outward_skin",
     "register_clouds",
     "register_ct",
     "reregister",
     "should_resume",
     "skin_template",
-    "twin_model",
 ]

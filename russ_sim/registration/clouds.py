@@ -33,7 +33,7 @@ def _poisson_disk(path: str, n_points: int, seed: int) -> TemplateCloud:
     tm = trimesh.load(path)
     if len(tm.faces) == 0:
         raise ValueError(f"{path}: no triangles could be read")
-    tm.fix_normals()  # outward, consistent winding whatever the file's (see scenes.outward_skin)
+    tm.fix_normals()  # outward, consistent winding whatever the file's (the artery tube's is not)
     mesh = o3d.geometry.TriangleMesh(o3d.utility.Vector3dVector(tm.vertices), o3d.utility.Vector3iVector(tm.faces))
     mesh.compute_triangle_normals()
     o3d.utility.random.seed(seed)

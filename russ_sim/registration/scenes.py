@@ -5,22 +5,15 @@
   plate with black square tiles, so every corner's position in {b} follows from the
   numbers here and nothing depends on how a renderer maps textures onto boxes. It does
   not collide (the probe tip touches its surface without being pushed off).
-* `outward_skin`: a skin mesh wound inward (as `arm_skin.stl` was generated until the
-  generator's winding fix) makes the renderer cull the outer surface, so the depth camera
-  sees the inside of the far wall and the flat bottom. This guard re-winds the mesh in
-  the spec (trimesh makes the winding consistent and outward); on an outward mesh it
-  changes nothing.
 """
 
 from __future__ import annotations
 
 from dataclasses import dataclass
-from functools import lru_cache
 
 import mujoco
 import numpy as np
 
-from russ_sim.phantom.files import skin_mesh_path
 from russ_sim.scene.compose import SceneConfig, _quiet_empty_prefix, build_spec
 
 
@@ -90,33 +83,6 @@ def chessboard_spec(board: Chessboard = Chessboard(), config: SceneConfig = Scen
     return spec
 
 
-@lru_cache(maxsize=1)
-def _outward_skin_arrays() -> tuple[np.ndarray, np.ndarray, bool]:
-    import trimesh
-
-    mesh = trimesh.load(str(skin_mesh_path()))
-    before = mesh.faces.copy()
-    mesh.fix_normals()  # consistent winding, outward for a closed surface
-    changed = before.shape != mesh.faces.shape or not np.array_equal(before, mesh.faces)
-    return mesh.vertices.astype(np.float32), mesh.faces.astype(np.int32), changed
-
-
-def outward_skin(spec: mujoco.MjSpec) -> mujoco.MjSpec:
-    """Re-wind the `skin` mesh of a composed spec outward (no-op when it already is)."""
-    verts, faces, changed = _outward_skin_arrays()
-    if changed:
-        mesh = spec.mesh("skin")
-        mesh.file = ""
-        mesh.uservert = verts.ravel()
-        mesh.userface = faces.ravel()
-    return spec
-
-
 def compile_spec(spec: mujoco.MjSpec) -> mujoco.MjModel:
     with _quiet_empty_prefix():
         return spec.compile()
-
-
-def twin_model(config: SceneConfig = SceneConfig()) -> mujoco.MjModel:
-    """The default scene with the skin mesh wound outward (see the module docstring)."""
-    return compile_spec(outward_skin(build_spec(config)))
