@@ -77,7 +77,7 @@ def main() -> int:
 
     from russ_sim.sensors.confidence import confidence_map
 
-    from russ_sim.sensors.confidence import _solve_fast, edge_weights
+    from russ_sim.sensors.confidence import TOL, _solve_fast, edge_weights
 
     twin = probe.render(data).image  # the pressed frame above: speckle, lumen, bone-free
     img0 = speckle_image(seed=0, shadow_cols=60, lumen=((250, 190), 40))
@@ -88,7 +88,7 @@ def main() -> int:
         exact = confidence_map(img, method="exact")
         entry = {"exact_ms": _median_ms(lambda img=img: confidence_map(img, method="exact"), reps),
                  "fast_ms": _median_ms(lambda img=img: confidence_map(img, method="fast"), reps),
-                 "iterations": _solve_fast(edge_weights(img), *img.shape, 1e-6, None)[1]}
+                 "iterations": _solve_fast(edge_weights(img), *img.shape, TOL, None)[1]}
         err = np.abs(confidence_map(img, method="fast") - exact)
         entry["fast_error_mean_max"] = (float(err.mean()), float(err.max()))
         if prev is not None:  # the next frame of a sweep, warm-started from the previous map
@@ -108,7 +108,7 @@ def main() -> int:
     for name, label in (("twin", "twin B-mode frame"), ("shadow", "speckle + lumen + 60-column shadow")):
         e = conf[name]
         print(f"  confidence map 550x375, {label}: exact (SuperLU) {e['exact_ms'][0]:.0f} ms; "
-              f"fast {e['fast_ms'][0]:.0f} ms (best {e['fast_ms'][2]:.0f}, {e['iterations']} CG iterations, "
+              f"fast (tol {TOL:g}) {e['fast_ms'][0]:.0f} ms (best {e['fast_ms'][2]:.0f}, {e['iterations']} CG iterations, "
               f"{e['exact_ms'][0] / e['fast_ms'][0]:.1f}x faster), error vs exact mean "
               f"{e['fast_error_mean_max'][0]:.4f} / max {e['fast_error_mean_max'][1]:.4f}   goal ≤ 50 ms")
         if "warm_ms" in e:

@@ -228,6 +228,28 @@ def apply_operator(C, S, E, SE, NE, x, out):
 
 
 @njit(cache=True)
+def apply_operator_dot(C, S, E, SE, NE, x, out):
+    """out = A x and returns x·out (one pass, for conjugate gradients)."""
+    apply_operator(C, S, E, SE, NE, x, out)
+    m, n = C.shape
+    s = 0.0
+    for c in range(m):
+        for r in range(n):
+            s += x[c, r] * out[c, r]
+    return s
+
+
+@njit(cache=True)
+def residual(C, S, E, SE, NE, b, x, out):
+    """out = b − A x."""
+    apply_operator(C, S, E, SE, NE, x, out)
+    m, n = C.shape
+    for c in range(m):
+        for r in range(n):
+            out[c, r] = b[c, r] - out[c, r]
+
+
+@njit(cache=True)
 def interpolation_weights(C, S, E, SE, NE):
     """Odd column i takes pw·(column i−1) + pe·(column i+1), row by row.
 
@@ -295,12 +317,63 @@ def _entry(C, S, E, SE, NE, c, r, dc, dr):
 
 
 @njit(cache=True)
+def _ap_column(C, S, E, SE, NE, W1, W2, c, out):
+    """Row c of A·P: fine column c against coarse columns c//2 − 1 … c//2 + 2, as
+    out[dr + 1, G − c//2 + 1, r] (a small buffer, reused: the full A·P no longer fits cache)."""
+    m, n = C.shape
+    out[:] = 0.0
+    base = c // 2
+    k = 1
+    for r in range(n):
+        a = C[c, r]
+        out[1, k, r] += a * W1[c, r]
+        out[1, k + 1, r] += a * W2[c, r]
+    for r in range(n - 1):
+        a = -S[c, r]
+        out[2, k, r] += a * W1[c, r + 1]
+        out[2, k + 1, r] += a * W2[c, r + 1]
+    for r in range(1, n):
+        a = -S[c, r - 1]
+        out[0, k, r] += a * W1[c, r - 1]
+        out[0, k + 1, r] += a * W2[c, r - 1]
+    if c + 1 < m:
+        k = (c + 1) // 2 - base + 1
+        for r in range(n):
+            a = -E[c, r]
+            out[1, k, r] += a * W1[c + 1, r]
+            out[1, k + 1, r] += a * W2[c + 1, r]
+        for r in range(n - 1):
+            a = -SE[c, r]
+            out[2, k, r] += a * W1[c + 1, r + 1]
+            out[2, k + 1, r] += a * W2[c + 1, r + 1]
+        for r in range(1, n):
+            a = -NE[c, r]
+            out[0, k, r] += a * W1[c + 1, r - 1]
+            out[0, k + 1, r] += a * W2[c + 1, r - 1]
+    if c > 0:
+        k = (c - 1) // 2 - base + 1
+        for r in range(n):
+            a = -E[c - 1, r]
+            out[1, k, r] += a * W1[c - 1, r]
+            out[1, k + 1, r] += a * W2[c - 1, r]
+        for r in range(n - 1):
+            a = -NE[c - 1, r + 1]
+            out[2, k, r] += a * W1[c - 1, r + 1]
+            out[2, k + 1, r] += a * W2[c - 1, r + 1]
+        for r in range(1, n):
+            a = -SE[c - 1, r - 1]
+            out[0, k, r] += a * W1[c - 1, r - 1]
+            out[0, k + 1, r] += a * W2[c - 1, r - 1]
+
+
+@njit(cache=True)
 def galerkin(C, S, E, SE, NE, pw, pe):
     """Pᵀ A P on the coarse grid of columns 0, 2, 4, … (a 9-point stencil again).
 
-    Two passes: AP (each fine node against coarse columns c//2 − 1 … c//2 + 2), then
-    Pᵀ(AP) for the five stored directions only. Node g's parents are column g//2 with
-    weight W1 and, for odd columns, g//2 + 1 with weight W2."""
+    Per coarse column J: the rows of AP of fine columns 2J−1, 2J, 2J+1 (each fine node
+    against coarse columns c//2 − 1 … c//2 + 2), then Pᵀ(AP) for the five stored
+    directions only. Node g's parents are column g//2 with weight W1 and, for odd columns,
+    g//2 + 1 with weight W2."""
     m, n = C.shape
     mc = (m + 1) // 2
     W1 = np.ones((m, n))
@@ -309,60 +382,9 @@ def galerkin(C, S, E, SE, NE, pw, pe):
         W1[c] = pw[c]
         if c + 1 < m:
             W2[c] = pe[c]
-    AP = np.zeros((m, 3, 4, n))  # [c, dr + 1, G − c//2 + 1, r]
-    for c in range(m):
-        base = c // 2
-        k = (c) // 2 - base + 1
-        for r in range(n):
-            a = C[c, r]
-            AP[c, 1, k, r] += a * W1[c, r]
-            AP[c, 1, k + 1, r] += a * W2[c, r]
-        k = (c) // 2 - base + 1
-        for r in range(n - 1):
-            a = -S[c, r]
-            AP[c, 2, k, r] += a * W1[c, r + 1]
-            AP[c, 2, k + 1, r] += a * W2[c, r + 1]
-        k = (c) // 2 - base + 1
-        for r in range(1, n):
-            a = -S[c, r - 1]
-            AP[c, 0, k, r] += a * W1[c, r - 1]
-            AP[c, 0, k + 1, r] += a * W2[c, r - 1]
-        if c + 1 < m:
-            k = (c + 1) // 2 - base + 1
-            for r in range(n):
-                a = -E[c, r]
-                AP[c, 1, k, r] += a * W1[c + 1, r]
-                AP[c, 1, k + 1, r] += a * W2[c + 1, r]
-        if c + 1 < m:
-            k = (c + 1) // 2 - base + 1
-            for r in range(n - 1):
-                a = -SE[c, r]
-                AP[c, 2, k, r] += a * W1[c + 1, r + 1]
-                AP[c, 2, k + 1, r] += a * W2[c + 1, r + 1]
-        if c + 1 < m:
-            k = (c + 1) // 2 - base + 1
-            for r in range(1, n):
-                a = -NE[c, r]
-                AP[c, 0, k, r] += a * W1[c + 1, r - 1]
-                AP[c, 0, k + 1, r] += a * W2[c + 1, r - 1]
-        if c > 0:
-            k = (c - 1) // 2 - base + 1
-            for r in range(n):
-                a = -E[c - 1, r]
-                AP[c, 1, k, r] += a * W1[c - 1, r]
-                AP[c, 1, k + 1, r] += a * W2[c - 1, r]
-        if c > 0:
-            k = (c - 1) // 2 - base + 1
-            for r in range(n - 1):
-                a = -NE[c - 1, r + 1]
-                AP[c, 2, k, r] += a * W1[c - 1, r + 1]
-                AP[c, 2, k + 1, r] += a * W2[c - 1, r + 1]
-        if c > 0:
-            k = (c - 1) // 2 - base + 1
-            for r in range(1, n):
-                a = -SE[c - 1, r - 1]
-                AP[c, 0, k, r] += a * W1[c - 1, r - 1]
-                AP[c, 0, k + 1, r] += a * W2[c - 1, r - 1]
+    prev = np.zeros((3, 4, n))  # AP row of column 2J − 1
+    cur = np.zeros((3, 4, n))
+    nxt = np.zeros((3, 4, n))
     Cc = np.zeros((mc, n))
     Sc = np.zeros((mc, n))
     Ec = np.zeros((mc, n))
@@ -370,29 +392,33 @@ def galerkin(C, S, E, SE, NE, pw, pe):
     NEc = np.zeros((mc, n))
     for J in range(mc):
         c = 2 * J
+        _ap_column(C, S, E, SE, NE, W1, W2, c, cur)
+        if c + 1 < m:
+            _ap_column(C, S, E, SE, NE, W1, W2, c + 1, nxt)
         for r in range(n):
             # f = 2J (weight 1, base J), 2J−1 (pe, base J−1), 2J+1 (pw, base J)
-            cc = AP[c, 1, 1, r]
-            ss = AP[c, 2, 1, r]
-            ee = AP[c, 1, 2, r]
-            se = AP[c, 2, 2, r]
-            ne = AP[c, 0, 2, r]
+            cc = cur[1, 1, r]
+            ss = cur[2, 1, r]
+            ee = cur[1, 2, r]
+            se = cur[2, 2, r]
+            ne = cur[0, 2, r]
             if c - 1 >= 0:
                 w = pe[c - 1, r]
-                cc += w * AP[c - 1, 1, 2, r]
-                ss += w * AP[c - 1, 2, 2, r]
+                cc += w * prev[1, 2, r]
+                ss += w * prev[2, 2, r]
             if c + 1 < m:
                 w = pw[c + 1, r]
-                cc += w * AP[c + 1, 1, 1, r]
-                ss += w * AP[c + 1, 2, 1, r]
-                ee += w * AP[c + 1, 1, 2, r]
-                se += w * AP[c + 1, 2, 2, r]
-                ne += w * AP[c + 1, 0, 2, r]
+                cc += w * nxt[1, 1, r]
+                ss += w * nxt[2, 1, r]
+                ee += w * nxt[1, 2, r]
+                se += w * nxt[2, 2, r]
+                ne += w * nxt[0, 2, r]
             Cc[J, r] = cc
             Sc[J, r] = -ss
             Ec[J, r] = -ee
             SEc[J, r] = -se
             NEc[J, r] = -ne
+        prev, nxt = nxt, prev
     return Cc, Sc, Ec, SEc, NEc
 
 
@@ -434,7 +460,11 @@ class Hierarchy:
     def __init__(self, C, S, E, SE, NE):
         self.levels = []
         while True:
-            cp, inv = line_factor(C, S)
+            # the chain factors serve only a lone column: the coarsest level and, with an
+            # odd column count, the last one (the strip smoother covers the others)
+            cp, inv = np.empty(C.shape), np.empty(C.shape)
+            if C.shape[0] % 2 == 1:
+                cp[-1:], inv[-1:] = line_factor(C[-1:], S[-1:])
             if C.shape[0] == 1:
                 self.levels.append((C, S, E, SE, NE, cp, inv, None, None, None))
                 break
@@ -460,8 +490,7 @@ class Hierarchy:
             return
         relax_strips(C, S, E, SE, NE, cp, inv, f, b, x, False, y0, y1)
         res = self._work[k][2]
-        apply_operator(C, S, E, SE, NE, x, res)
-        np.subtract(b, res, out=res)
+        residual(C, S, E, SE, NE, b, x, res)
         bc, xc = self._work[k + 1][0], self._work[k + 1][1]
         _restrict(res, pw, pe, bc)
         xc[:] = 0.0

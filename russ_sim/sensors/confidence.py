@@ -16,13 +16,16 @@ Two solvers of the SAME linear system:
   * "exact": SuperLU direct sparse solve at full resolution (the reference, ~1–3 s);
   * "fast": conjugate gradients preconditioned by a semicoarsening multigrid V-cycle
     (column-line smoother, Schaffer interpolation, Galerkin coarse operators; see
-    _confidence_mg), compiled with numba, stopped at a relative residual of `tol`. It
-    needs ~20–30 iterations on twin frames: speckle leaves small pixel islands tied to
-    the rest by ε-weight edges, near-null modes that the residual understates (at
-    tol 1e-4 the mean error is still 0.02–0.03). Its error against "exact" is measured in
-    tests/test_confidence.py and scripts/bench_sensors.py. Solving a downsampled image
-    instead is not a valid shortcut (mean error 0.17–0.24, FACTS.md §9): the
-    full-resolution system is solved.
+    _confidence_mg), compiled with numba, stopped at a relative residual of `tol`
+    (default 1e-5: 13–17 iterations on twin frames). The stopping rule was chosen on the
+    error against "exact", not on the residual: speckle leaves small pixel islands tied to
+    the rest by ε-weight edges, and the V-cycle under-resolves a smooth depth-band mode
+    across the whole width, near-null modes that the residual understates (at tol 1e-4
+    the mean error is still 0.02–0.03). Measured on four 550×375 twin B-mode frames
+    (scripts/bench_sensors.py and tests/test_confidence.py): tol 1e-5 gives mean 0.0010–
+    0.0018 / max 0.008–0.028; tol 1e-6, 22–26 iterations, mean ≤ 2e-4 / max ≤ 0.007.
+    Solving a downsampled image instead is not a valid shortcut (mean error 0.17–0.24,
+    FACTS.md §9): the full-resolution system is solved.
 """
 
 from __future__ import annotations
@@ -39,6 +42,7 @@ from . import _confidence_mg as mg
 
 EPSILON = 1e-5  # added to every weight (reference code: 10e-6)
 MAX_ITERATIONS = 200
+TOL = 1e-5  # default stopping residual of "fast", chosen on the error vs "exact" (see above)
 METHODS = ("fast", "exact")
 
 
@@ -87,15 +91,16 @@ def confidence_map(
     beta: float = 90.0,
     gamma: float = 0.05,
     method: str = "fast",
-    tol: float = 1e-6,
+    tol: float = TOL,
     initial: np.ndarray | None = None,
 ) -> np.ndarray:
     """Confidence in [0, 1] per pixel, same shape as `image` (rows = depth).
 
     method: "fast" (multigrid-preconditioned CG, default) or "exact" (direct sparse solve).
-    tol: relative residual at which "fast" stops. 1e-6 keeps the error against "exact"
-    at mean ~1e-4 / max < 0.005 on twin frames with contact shadows; 1e-5 gives mean
-    ~0.001 / max ~0.02 (measured, scripts/bench_sensors.py). initial: a previous map of the same shape to
+    tol: relative residual at which "fast" stops. The default 1e-5 keeps the error
+    against "exact" at mean ≤ 0.002 / max ≤ 0.03 on twin frames (the goal is < 0.01 /
+    < 0.05); 1e-6 gives mean ~1e-4 / max < 0.007 for ~1.5× the time (measured,
+    scripts/bench_sensors.py). initial: a previous map of the same shape to
     start "fast" from (consecutive frames of a sweep are similar). If "fast" has not
     converged after `MAX_ITERATIONS`, the exact solve is used and a RuntimeWarning says so.
     """
@@ -174,23 +179,21 @@ def _solve_fast(w: EdgeWeights, H: int, W: int, tol: float, x0: np.ndarray | Non
     hierarchy = mg.Hierarchy(C, S, E, SE, NE)
     x = np.zeros_like(b) if x0 is None else np.ascontiguousarray(x0.T)
     r = np.empty_like(b)
-    mg.apply_operator(C, S, E, SE, NE, x, r)
-    np.subtract(b, r, out=r)
+    mg.residual(C, S, E, SE, NE, b, x, r)
     z = hierarchy.v_cycle(r)
     p = z.copy()
     Ap = np.empty_like(b)
     rz = _dot(r, z)
     stop = tol * tol * _dot(b, b)
     iterations = 0
-    while _dot(r, r) > stop:
+    rr = _dot(r, r)
+    while rr > stop:
         if iterations == MAX_ITERATIONS:
             warnings.warn(f"confidence_map: fast solver did not reach tol={tol} in {MAX_ITERATIONS} iterations; "
                           "used the exact solve", RuntimeWarning, stacklevel=3)
             return _solve_exact(w, H, W), -1
-        mg.apply_operator(C, S, E, SE, NE, p, Ap)
-        step = rz / _dot(p, Ap)
-        _axpy(step, p, x)
-        _axpy(-step, Ap, r)
+        step = rz / mg.apply_operator_dot(C, S, E, SE, NE, p, Ap)
+        rr = _cg_update(step, p, Ap, x, r)
         z = hierarchy.v_cycle(r)
         rz_new = _dot(r, z)
         _xpay(z, rz_new / rz, p)  # p = z + β p
@@ -209,10 +212,16 @@ def _dot(a, b):
 
 
 @njit(cache=True)
-def _axpy(alpha, x, y):
+def _cg_update(step, p, Ap, x, r):
+    """x += step·p, r −= step·Ap; returns r·r (one pass)."""
+    s = 0.0
     for i in range(x.shape[0]):
         for j in range(x.shape[1]):
-            y[i, j] += alpha * x[i, j]
+            x[i, j] += step * p[i, j]
+            v = r[i, j] - step * Ap[i, j]
+            r[i, j] = v
+            s += v * v
+    return s
 
 
 @njit(cache=True)
