@@ -2,6 +2,7 @@
 
     russ-sim run [--seed S] [--out DIR] [--task T] [--case 1|2]   main job: one motion-aware episode
     russ-sim press-slide [--seed S]       twin-core check: press and slide the probe on the phantom
+    russ-sim sweep EXPERIMENT --episodes N --workers W --out DIR [--ray ADDRESS]   a paper experiment
     russ-sim bench --out FILE.json        component timings (ms, median) with machine and settings
     russ-sim train-seg --variant arm|forearm [--out FILE]   train the arm UNet-VGG16 on renders
     russ-sim train-bmode [--out FILE]     train the B-mode vessel U-Net on rendered sweeps
@@ -240,15 +241,44 @@ def cmd_eval_trigger(args: argparse.Namespace) -> int:
 def cmd_bench(args: argparse.Namespace) -> int:
     from russ_sim.bench.timings import write_bench
 
-    rep = write_bench(Path(args.out), repeats=args.repeats)
+    rep = write_bench(Path(args.out), repeats=args.repeats, episode_s=args.episode_s)
     t = rep["timings_ms_median"]
     width = max(len(k) for k in t)
     print(f"russ-sim bench: median of {args.repeats} calls, 1 torch thread, load {rep['machine']['load_average_1min']:.1f}")
     for k, v in t.items():
-        unit = "x" if k.endswith("speedup") else "ms"
+        unit = "x" if k.endswith(("speedup", "ratio")) else "ms"
         print(f"  {k:<{width}}  {v:9.2f} {unit}")
+    if rep["episode"] is not None:
+        e = rep["episode"]
+        print(f"  {'episode_real_time_factor':<{width}}  {e['real_time_factor']:9.2f} x  ({e['task']}, first {e['sim_s']:.0f} sim s)")
     print(f"  wrote {args.out}")
     return 0
+
+
+def cmd_sweep(args: argparse.Namespace) -> int:
+    """One of the paper's experiments over many episodes, resumable, with a report."""
+    from russ_sim.experiments import EXPERIMENTS, run_sweep
+
+    if args.list:
+        for name, e in EXPERIMENTS.items():
+            print(f"  {name:<16} {e.summary} (default {e.default_episodes} episodes)")
+        return 0
+    if args.experiment is None:
+        raise SystemExit(f"russ-sim sweep: name an experiment: {', '.join(EXPERIMENTS)}")
+    out = Path(args.out) if args.out else Path("runs") / f"sweep_{args.experiment}"
+    t0 = time.perf_counter()
+
+    def progress(row: dict) -> None:
+        state = "ok" if row["status"] == "ok" else "FAILED"
+        print(f"  {row['key']:<16} {state}  ({row['wall_s']:.1f} s)", flush=True)
+
+    try:
+        r = run_sweep(args.experiment, out, args.episodes, args.workers, args.ray, args.tiny, on_row=progress)
+    except ValueError as exc:
+        raise SystemExit(f"russ-sim sweep: {exc}") from None
+    print(f"russ-sim sweep {args.experiment}: ran {r['ran']}, skipped {r['skipped']} finished, failed {r['failed']} "
+          f"in {time.perf_counter() - t0:.0f} s -> {r['report']}")
+    return 1 if r["failed"] else 0
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -264,9 +294,21 @@ def main(argv: list[str] | None = None) -> int:
     run.add_argument("--no-record", action="store_true", help="skip the Rerun recording")
     run.add_argument("--quiet", action="store_true", help="no progress bar")
     run.set_defaults(func=cmd_run)
+    sw = sub.add_parser("sweep", help="a paper experiment over many episodes (local pool or Ray), resumable, with a report")
+    sw.add_argument("experiment", nargs="?", help="segmentation, icp-convergence, icp-crop, confidence, motion, stitching")
+    sw.add_argument("--episodes", type=int, default=None, help="episodes (per case/variant/arm of the experiment; "
+                    "default: the experiment's own)")
+    sw.add_argument("--workers", type=int, default=2, help="parallel episodes (default 2: both cores)")
+    sw.add_argument("--out", default=None, help="results folder (default runs/sweep_<experiment>); re-run to resume")
+    sw.add_argument("--ray", metavar="ADDRESS", default=None, help="run on a Ray cluster at ADDRESS ('local': start one here)")
+    sw.add_argument("--tiny", action="store_true", help="test-size settings (shorter sweeps, fewer images)")
+    sw.add_argument("--list", action="store_true", help="list the experiments")
+    sw.set_defaults(func=cmd_sweep)
     bn = sub.add_parser("bench", help="component timings (ms, median) with the machine and settings, as JSON")
     bn.add_argument("--out", required=True, help="JSON file to write")
     bn.add_argument("--repeats", type=int, default=10, help="calls timed per component (default 10)")
+    bn.add_argument("--episode-s", type=float, default=20.0, help="sim seconds of the main job's episode timed for "
+                    "its real-time factor (default 20; 0 skips it)")
     bn.set_defaults(func=cmd_bench)
     ps = sub.add_parser("press-slide", help="twin-core check: press 5 N and slide 100 mm, force/tracking figures")
     ps.add_argument("--seed", type=int, default=0, help="random seed of the start station (default 0)")

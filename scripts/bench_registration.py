@@ -16,7 +16,7 @@ import platform
 import time
 from dataclasses import replace
 
-import registration_experiments as rx
+from russ_sim.experiments import rig as rx
 
 import numpy as np
 

@@ -10,7 +10,7 @@ import argparse
 import json
 import time
 
-import registration_experiments as rx
+from russ_sim.experiments import rig as rx
 
 import numpy as np
 

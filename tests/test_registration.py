@@ -3,7 +3,7 @@ hand–eye against the true camera pose, re-registration over seeded moves, ArUc
 
 import numpy as np
 import pytest
-import registration_experiments as rx  # scripts/ (conftest): twin rig and truth metrics
+from russ_sim.experiments import rig as rx
 from scipy.spatial.transform import Rotation
 
 from russ_sim.registration import (

@@ -66,7 +66,10 @@ def _segmenters(config: TaskConfig, env):
 
 
 def run_episode(seed: int = 0, config: TaskConfig | None = None, out_dir: Path | None = None,
-                progress: bool = True, record: bool = True, max_sim_s: float | None = None) -> EpisodeResult:
+                progress: bool = True, record: bool = True, max_sim_s: float | None = None,
+                until=None) -> EpisodeResult:
+    """One episode of `config` from `seed`. max_sim_s cuts it short; `until(policy)` ends
+    it as soon as it returns True (a sweep that needs only part of the episode)."""
     from russ_sim.envs.scan_env import ScanEnv
     from russ_sim.policy import MotionAwarePolicy
 
@@ -94,6 +97,8 @@ def run_episode(seed: int = 0, config: TaskConfig | None = None, out_dir: Path |
         bar = tqdm(total=round(limit, 1), unit="sim s", desc="episode", leave=False, mininterval=0.5)
     terminated = truncated = False
     while not policy.done and not (terminated or truncated) and obs["time"][0] < limit:
+        if until is not None and until(policy):
+            break
         n_frames = len(policy.frames)
         action = policy.act(obs, policy_info(info, config))
         if len(policy.frames) > n_frames:  # a frame kept from this observation: its ground truth
@@ -282,12 +287,10 @@ def write_outputs(out: Path, summary: dict, policy, log: dict, record: bool = Tr
 
 
 def _plot(path: Path, summary, policy, log) -> None:
-    import matplotlib
+    from matplotlib.figure import Figure  # no pyplot: a notebook's backend is left alone
 
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
-    fig, ax = plt.subplots(2, 2, figsize=(11, 7))
+    fig = Figure(figsize=(11, 7))
+    ax = fig.subplots(2, 2)
     t = log["time"]
     if len(t):
         ax[0, 0].plot(log["probe"][:, 1] * 1e3, log["probe"][:, 0] * 1e3, lw=0.8, label="probe")
@@ -319,7 +322,6 @@ def _plot(path: Path, summary, policy, log) -> None:
         os.replace(tmp, path)
     finally:
         Path(tmp).unlink(missing_ok=True)
-        plt.close(fig)
 
 
 def _record(path: Path, policy, log) -> None:

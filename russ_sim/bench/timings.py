@@ -42,6 +42,20 @@ def component_timings(repeats: int = 10) -> dict:
     pose = obs["probe_pose"]
     hold = np.concatenate([pose[:3], quat_to_rotvec(pose[3:]), [0.0]])
     out["env_step_no_render_ms"] = _median_ms(lambda: env.loop.step(env._target_from_action(hold), 1), repeats * 10)
+    # the same control period of bare physics: mj_step × decimation, no law, no estimate
+    import mujoco
+
+    n_sub = env.loop.decimation
+
+    def raw_period():
+        for _ in range(n_sub):
+            mujoco.mj_step(m, d)
+
+    snapshot = (d.qpos.copy(), d.qvel.copy(), d.act.copy(), d.time)
+    out["raw_mj_step_period_ms"] = _median_ms(raw_period, repeats * 10)
+    d.qpos[:], d.qvel[:], d.act[:], d.time = snapshot
+    mujoco.mj_forward(m, d)
+    out["control_overhead_ratio"] = out["env_step_no_render_ms"] / out["raw_mj_step_period_ms"]
     out["camera_rgbd_512x384_ms"] = _median_ms(lambda: env.camera.capture(d, np.random.default_rng(0)), repeats)
     out["camera_still_1536x1152_ms"] = _median_ms(lambda: env.still_camera.capture(d, np.random.default_rng(0)), max(3, repeats // 3))
     frame = env.camera.capture(d, np.random.default_rng(0))
@@ -76,19 +90,30 @@ def component_timings(repeats: int = 10) -> dict:
     return out
 
 
+def episode_real_time_factor(task: str = "motion_aware_scan", sim_s: float = 20.0, seed: int = 0) -> dict:
+    """The first `sim_s` of the main job's episode (hand–eye, registration, approach and
+    scanning at the task's sensor rates): simulated seconds per wall second of the loop."""
+    from russ_sim.bench.episode import run_episode
+    from russ_sim.config import load_task
+
+    s = run_episode(seed=seed, config=load_task(task), progress=False, record=False, max_sim_s=sim_s).summary
+    return {"task": task, "sim_s": s["sim_time_s"], "real_time_factor": s["real_time_factor"]}
+
+
 def _quat_to_mat(q):
     from russ_sim.transforms import quat_to_mat as _mat
 
     return _mat(q)
 
 
-def write_bench(path: Path, repeats: int = 10) -> dict:
+def write_bench(path: Path, repeats: int = 10, episode_s: float = 20.0) -> dict:
     import mujoco
     import torch
 
     t = component_timings(repeats)
     report = {
         "timings_ms_median": t,
+        "episode": episode_real_time_factor(sim_s=episode_s) if episode_s > 0 else None,
         "settings": {"repeats": repeats, "torch_threads": 1, "camera": "512x384", "bmode": "375x550",
                      "confidence_tol": 1e-6},
         "machine": {"cpu_count": os.cpu_count(), "platform": platform.platform(), "python": platform.python_version(),

@@ -70,7 +70,8 @@ def evaluate_segmentation(variant: str, n_images: int, seed: int, backends: tupl
         t = np.asarray(times[b][min(3, len(times[b]) - 1):])  # first calls warm up the allocator
         row = {"dice_mean": float(s.mean()), "dice_std": float(s.std()), "dice_min": float(s.min()),
                "dice_occluded_mean": float(s[occ].mean()) if occ.any() else float("nan"),
-               "ms_median": float(np.median(t)), "ms_mean": float(t.mean()), "ms_std": float(t.std())}
+               "ms_median": float(np.median(t)), "ms_mean": float(t.mean()), "ms_std": float(t.std()),
+               "dice": s.tolist(), "occluded": occ.tolist()}
         if b == "learned":
             row["input_size"] = list(segs[b].input_size)
             row["width"] = float(segs[b].train_config.get("width", float("nan")))

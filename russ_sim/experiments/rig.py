@@ -1,15 +1,10 @@
-"""Registration and planning experiments in the twin, shared by the eval script, the
-benchmark and the tests. Ground truth (MuJoCo poses, the analytic phantom) is read here
-for the metrics only; the estimators get frames, masks and the hand–eye estimate.
+"""The registration rig: the twin scene, its Kinect and the hand–eye estimate, with
+ground-truth metrics; shared by the sweeps, the eval/bench scripts and the tests.
+Ground truth (MuJoCo poses, the analytic phantom) is read here for the metrics only;
+the estimators get frames, masks and the hand–eye estimate.
 """
 
 from __future__ import annotations
-
-import os
-
-os.environ.setdefault("OMP_NUM_THREADS", "2")  # a shared 2-core machine: keep Open3D modest
-
-import russ_sim  # noqa: F401  (first: headless GL before mujoco)
 
 from dataclasses import dataclass, field
 from typing import NamedTuple

@@ -1,0 +1,247 @@
+"""DIR/report.md for a sweep: the twin's figures beside the paper's, plus the ground-truth
+errors the paper could not measure, and matplotlib plots mirroring the paper's figures.
+Rebuilt from results.jsonl each time (so a resumed sweep's report covers every episode)."""
+
+from __future__ import annotations
+
+import os
+import tempfile
+import time
+from pathlib import Path
+
+import numpy as np
+
+
+def _ms(v, fmt: str = ".2f") -> str:
+    """mean ± sample SD of the values present, or a dash."""
+    v = np.asarray([x for x in v if x is not None], float)
+    v = v[np.isfinite(v)]
+    return "—" if v.size == 0 else f"{v.mean():{fmt}} ± {v.std(ddof=1) if v.size > 1 else 0.0:{fmt}}"
+
+
+def _save(fig, path: Path) -> str:
+    fd, tmp = tempfile.mkstemp(dir=path.parent, suffix=".png")
+    os.close(fd)
+    try:
+        fig.tight_layout()
+        fig.savefig(tmp, dpi=110, format="png")
+        os.replace(tmp, path)
+    finally:
+        Path(tmp).unlink(missing_ok=True)
+    return path.name
+
+
+def _figure(nrows: int = 1, ncols: int = 1, figsize=(6, 3.5)):
+    """A figure without pyplot: the caller's backend (a notebook's inline one) is left alone."""
+    from matplotlib.figure import Figure
+
+    fig = Figure(figsize=figsize)
+    return fig, fig.subplots(nrows, ncols)
+
+
+# --- per experiment: (markdown lines, plots) --------------------------------------------------
+def _segmentation(rows: list[dict], out: Path) -> list[str]:
+    pooled: dict[tuple[str, str], dict] = {}
+    for r in rows:
+        res = r["result"]
+        for b, row in res["backends"].items():
+            d = pooled.setdefault((res["variant"], b), {"dice": [], "ms": [], "occ": []})
+            d["dice"] += row["dice"]
+            d["occ"] += row["occluded"]
+            d["ms"].append(row["ms_median"])
+    lines = ["| dataset | backend | images | Dice mean ± std | Dice, probe occluding | min | ms/image (median of episodes) | paper |",
+             "|---|---|---|---|---|---|---|---|"]
+    paper = {"arm": "0.94 ± 0.04, 5.3 ms (GPU)", "forearm": "0.95 ± 0.03, 5.4 ms (GPU)"}
+    for (v, b), d in sorted(pooled.items()):
+        s, occ = np.asarray(d["dice"]), np.asarray(d["occ"], bool)
+        lines.append(f"| {v} | {b} | {len(s)} | {s.mean():.3f} ± {s.std():.3f} | "
+                     f"{f'{s[occ].mean():.3f}' if occ.any() else '—'} | {s.min():.3f} | {np.median(d['ms']):.1f} | "
+                     f"{paper[v] if b == 'learned' else '—'} |")
+    fig, ax = _figure(figsize=(7, 3.5))
+    keys = sorted(pooled)
+    ax.boxplot([pooled[k]["dice"] for k in keys], tick_labels=[f"{v}\n{b}" for v, b in keys])
+    ax.axhline(0.96, color="g", lw=0.8, ls="--", label="goal 0.96")
+    ax.set(ylabel="Dice per image", title="arm segmentation on held-out renders (Table I)")
+    ax.legend(fontsize=8)
+    lines += ["", f"![Dice distribution]({_save(fig, out / 'segmentation_dice.png')})"]
+    return lines
+
+
+def _icp_convergence(rows: list[dict], out: Path) -> list[str]:
+    res = [r["result"] for r in rows]
+    ok = [x for x in res if x["success"]]
+    it_02 = [next((k + 1 for k, v in enumerate(x["rmse_history_mm"]) if v <= 0.2), None) for x in res]
+    lines = ["| figure | twin (mean ± SD over poses) | paper |", "|---|---|---|",
+             f"| poses / registrations reported successful | {len(res)} / {len(ok)} | — |",
+             f"| points P_ct / P_c | {res[0]['points_ct']} / {_ms([x['points_camera'] for x in res], '.0f')} | 1379 / 925 |",
+             f"| ICP iterations | {_ms([x['icp_iterations'] for x in res], '.1f')} | converged after 25 |",
+             f"| iterations until the residual ≤ 0.2 mm | {_ms(it_02, '.1f')} (never in {sum(v is None for v in it_02)}) | 25 |",
+             f"| final ICP residual (mm) | {_ms([x['rmse_mm'] for x in res])} | 0.16 (MSE) |",
+             f"| true error: rotation (deg) | {_ms([x['rot_err_deg'] for x in res])} | not measurable |",
+             f"| true error: translation (mm) | {_ms([x['trans_err_mm'] for x in res])} | not measurable |",
+             f"| true error at the artery, mean / max (mm) | {_ms([x['artery_err_mean_mm'] for x in res])} / "
+             f"{_ms([x['artery_err_max_mm'] for x in res])} | not measurable |",
+             f"| time per registration (ms, median) | {np.median([x['time_ms'] for x in res]):.0f} | — |"]
+    fig, ax = _figure(figsize=(6, 3.5))
+    for x in res:
+        ax.plot(np.arange(1, len(x["rmse_history_mm"]) + 1), x["rmse_history_mm"], lw=0.7, alpha=0.7)
+    ax.axhline(0.2, color="k", lw=0.6, ls="--", label="paper: 0.2 mm after 25 it.")
+    ax.set(xlabel="ICP iteration", ylabel="residual (mm)", title="CT → camera ICP convergence", yscale="log")
+    ax.legend(fontsize=8)
+    lines += ["", "Residual = Open3D's inlier RMSE (the paper's 'MSE' is in mm, the same quantity up to the name).",
+              "", f"![ICP convergence]({_save(fig, out / 'icp_convergence.png')})"]
+    return lines
+
+
+PAPER_CROP_RESULTS = {"10%": (64, 0.3), "20%": (68, 1.6), "40%": (83, 4.4), "10%+90%": (168, 2.7)}
+
+
+def _icp_crop(rows: list[dict], out: Path) -> list[str]:
+    names = list(rows[0]["result"])
+    lines = ["| crop | points | success | ICP iterations | final residual (mm) | true rot. (deg) | true transl. (mm) | "
+             "artery max (mm) | ms | paper: iterations, final MSE (mm) |", "|---|---|---|---|---|---|---|---|---|---|"]
+    for n in names:
+        c = [r["result"][n] for r in rows]
+        p = PAPER_CROP_RESULTS.get(n)
+        lines.append(f"| {n} | {_ms([x['points'] for x in c], '.0f')} | {sum(x['success'] for x in c)}/{len(c)} | "
+                     f"{_ms([x['icp_iterations'] for x in c], '.1f')} | {_ms([x['rmse_mm'] for x in c])} | "
+                     f"{_ms([x['rot_err_deg'] for x in c])} | {_ms([x['trans_err_mm'] for x in c])} | "
+                     f"{_ms([x['artery_err_max_mm'] for x in c])} | {np.median([x['time_ms'] for x in c]):.0f} | "
+                     f"{'—' if p is None else f'{p[0]}, {p[1]}'} |")
+    fig, ax = _figure(1, 2, figsize=(9, 3.5))
+    ax[0].boxplot([[r["result"][n]["rmse_mm"] for r in rows] for n in names], tick_labels=names)
+    ax[0].set(ylabel="final ICP residual (mm)", title="residual (what the paper reports)")
+    ax[1].boxplot([[r["result"][n]["artery_err_max_mm"] for r in rows] for n in names], tick_labels=names)
+    ax[1].set(ylabel="true artery error, max (mm)", title="true error (twin only)")
+    lines += ["", f"![ICP under occlusion]({_save(fig, out / 'icp_crop.png')})"]
+    return lines
+
+
+def _confidence(rows: list[dict], out: Path) -> list[str]:
+    by = {False: {}, True: {}}
+    for r in rows:
+        by[r["params"]["correction"]][r["seed"]] = r["result"]
+    seeds = sorted(set(by[False]) & set(by[True]))
+    lines = ["| correction | episodes | vessel fully in view (fraction of scan time) | corrections applied | "
+             "contact force (N) | paper |", "|---|---|---|---|---|---|"]
+    for on in (False, True):
+        v = list(by[on].values())
+        lines.append(f"| {'with' if on else 'without'} | {len(v)} | {_ms([x['vessel_in_view_fraction'] for x in v])} | "
+                     f"{_ms([x['confidence_corrections'] for x in v])} | {_ms([x['force_mean_N'] for x in v])} | "
+                     f"{'complete' if on else 'artery partly out of view'} |")
+    if seeds:
+        diff = [by[True][s]["vessel_in_view_fraction"] - by[False][s]["vessel_in_view_fraction"] for s in seeds]
+        better = sum(d > 0 for d in diff)
+        lines += ["", f"Paired by seed: with − without = {_ms(diff)} (higher with the correction in {better} of "
+                      f"{len(seeds)} seeds)."]
+        fig, ax = _figure(figsize=(6, 3.5))
+        x = np.arange(len(seeds))
+        ax.bar(x - 0.2, [by[False][s]["vessel_in_view_fraction"] for s in seeds], 0.4, label="without")
+        ax.bar(x + 0.2, [by[True][s]["vessel_in_view_fraction"] for s in seeds], 0.4, label="with")
+        ax.set(xticks=x, xticklabels=[str(s) for s in seeds], xlabel="seed", ylabel="vessel fully in view",
+               title="confidence correction", ylim=(0, 1.05))
+        ax.legend(fontsize=8)
+        lines += ["", f"![confidence correction]({_save(fig, out / 'confidence.png')})"]
+    return lines
+
+
+def _normality(x: np.ndarray) -> str:
+    if len(x) < 4:
+        return "n < 4"
+    from statsmodels.stats.diagnostic import lilliefors
+
+    _, p = lilliefors(x, dist="norm")
+    return f"p = {p:.2f} ({'normal' if p > 0.05 else 'not normal'} at 5 %)"
+
+
+def _motion(rows: list[dict], out: Path) -> list[str]:
+    from scipy import stats
+
+    cases = {1: [], 2: []}
+    for r in rows:
+        cases[r["params"]["case"]].append(r["result"])
+    lines = ["| case | moves | detected | e_mc, marker (mm) | e_mc, true marker poses (mm) | Lilliefors (marker e_mc) | "
+             "detection delay (s) | resumed | paper e_mc (mm) |", "|---|---|---|---|---|---|---|---|---|"]
+    emc, true = {}, {}
+    paper = {1: "6.1 ± 1.6", 2: "6.9 ± 1.6"}
+    for c, res in cases.items():
+        emc[c] = np.array([e for x in res for e in x["e_mc_mm"] if e is not None])
+        true[c] = np.array([e for x in res for e in x["e_mc_true_mm"] if e is not None])
+        delays = [d for x in res for d in x["detection_delay_s"]]
+        resumed = sum(any(x["resumed"]) for x in res)
+        lines.append(f"| {c} ({'robot away' if c == 1 else 'robot in contact'}) | {len(res)} | "
+                     f"{sum(x['moves_detected'] for x in res)} | {_ms(emc[c])} | {_ms(true[c])} | {_normality(emc[c])} | "
+                     f"{_ms(delays)} | {resumed}/{len(res)} | {paper[c]} |")
+    if len(emc[1]) > 1 and len(emc[2]) > 1:
+        t = stats.ttest_ind(emc[1], emc[2])
+        tt = stats.ttest_ind(true[1], true[2]) if len(true[1]) > 1 and len(true[2]) > 1 else None
+        lines += ["", f"Two-sample t-test, case 1 vs case 2: marker e_mc t = {t.statistic:.2f}, p = {t.pvalue:.3f}"
+                      + (f"; true e_mc t = {tt.statistic:.2f}, p = {tt.pvalue:.3f}" if tt is not None else "")
+                      + " (paper: p = 0.14)."]
+    fig, ax = _figure(figsize=(6, 3.5))
+    data = [emc[1], emc[2], true[1], true[2]]
+    ax.boxplot([d if len(d) else [np.nan] for d in data],
+               tick_labels=["case 1\nmarker", "case 2\nmarker", "case 1\ntrue", "case 2\ntrue"])
+    ax.axhline(10, color="r", lw=0.8, ls="--", label="resume threshold 10 mm")
+    ax.set(ylabel="e_mc (mm)", title="motion compensation error (Eq. 7)")
+    ax.legend(fontsize=8)
+    lines += ["", "Marker e_mc: Eq. 7 with the ArUco positions the pipeline detects (what the paper reports); true: "
+                  "the same with the marker's true positions in the twin.",
+              "", f"![e_mc per case]({_save(fig, out / 'motion_e_mc.png')})"]
+    return lines
+
+
+def _stitching(rows: list[dict], out: Path) -> list[str]:
+    res = [r["result"] for r in rows]
+    methods = ("none", "registration", "fine")
+    lines = ["| stitching | junction gap (mm) | episodes with a junction |", "|---|---|---|"]
+    gaps = {m: [x["stitch_gap_mm"][m] for x in res if x["stitch_gap_mm"][m] is not None] for m in methods}
+    for m in methods:
+        lines.append(f"| {m} | {_ms(gaps[m])} | {len(gaps[m])}/{len(res)} |")
+    lines += ["", f"Centerline error of the stitched vessel vs the true artery: {_ms([x['centerline_error_mm'] for x in res])} mm; "
+                  f"sweeps complete {sum(x['sweep_complete'] for x in res)}/{len(res)}. Paper: the gap and dislocation at the "
+                  "junction are removed only by the fine adjustment."]
+    fig, ax = _figure(figsize=(6, 3.5))
+    ax.boxplot([gaps[m] if gaps[m] else [np.nan] for m in methods], tick_labels=list(methods))
+    ax.set(ylabel="junction gap (mm)", yscale="log", title="stitching the sweeps before / after the move")
+    lines += ["", f"![stitching]({_save(fig, out / 'stitching.png')})"]
+    return lines
+
+
+SECTIONS = {"segmentation": _segmentation, "icp-convergence": _icp_convergence, "icp-crop": _icp_crop,
+            "confidence": _confidence, "motion": _motion, "stitching": _stitching}
+
+
+def write_report(out: Path, experiment: str, keys: list[str] | None = None) -> Path:
+    """Write out/report.md (atomically) from out/results.jsonl; returns its path."""
+    from russ_sim.experiments.paper import EXPERIMENTS
+    from russ_sim.experiments.sweep import finished, read_results
+
+    out = Path(out)
+    exp = EXPERIMENTS[experiment]
+    all_rows = read_results(out)
+    done = finished(all_rows)
+    keys = keys if keys is not None else sorted(done)
+    rows = [done[k] for k in keys if k in done]
+    failed = {r["key"] for r in all_rows if r.get("status") == "error"} - set(done)
+    lines = [f"# Sweep `{experiment}`: {exp.summary}", "",
+             f"{len(rows)} of {len(keys)} episodes finished" + (f", {len(failed)} failed ({', '.join(sorted(failed))})"
+                                                              if failed else "")
+             + f"; report written {time.strftime('%Y-%m-%d %H:%M')}; russ_sim {rows[0]['version'] if rows else '?'}"
+             + (" — **tiny settings** (test size, not the paper's)" if rows and rows[0].get("tiny") else "") + ".",
+             "", f"Paper: {exp.paper}.", ""]
+    if rows:
+        lines += SECTIONS[experiment](rows, out)
+        wall = [r["wall_s"] for r in rows]
+        lines += ["", f"Wall time per episode: median {np.median(wall):.1f} s, total {sum(wall) / 60:.1f} worker-minutes. "
+                      "Per-episode results with the resolved settings: `results.jsonl`."]
+    path = out / "report.md"
+    fd, tmp = tempfile.mkstemp(dir=out, suffix=".md.tmp")
+    try:
+        with os.fdopen(fd, "w") as f:
+            f.write("\n".join(lines) + "\n")
+        os.replace(tmp, path)
+    except BaseException:
+        Path(tmp).unlink(missing_ok=True)
+        raise
+    return path
