@@ -155,3 +155,32 @@ def test_multigrid_solves_a_homogeneous_anisotropic_image_in_a_few_iterations():
     assert 0 < iterations <= 6
     # and the answer is the 1-D random walk between the seeds: linear in depth
     assert np.allclose(x[:, 100], np.linspace(1, 0, 550)[1:-1], atol=1e-6)
+
+
+@pytest.mark.slow
+def test_fast_default_meets_the_accuracy_goal_on_a_twin_frame():
+    # The default stopping residual was chosen on the error against the exact map (the
+    # residual understates the speckle's near-null modes): hold it on a real twin frame.
+    import warnings
+
+    import mujoco
+    from russ_sim.bench.contact import approach, phantom_pose, probe_down_quat, skin_point
+    from russ_sim.control import ControlLoop
+    from russ_sim.phantom import ArmPhantom
+    from russ_sim.scene import build_model, reset_to_home
+    from russ_sim.sensors import UltrasoundProbe
+
+    model = build_model()
+    data = mujoco.MjData(model)
+    reset_to_home(model, data)
+    R, p = phantom_pose(model, data)
+    ph = ArmPhantom()
+    centre = ph.artery_centerline(np.array([-0.12]))[0]
+    approach(ControlLoop(model, data), skin_point(ph, R, p, -0.12, centre[1]), probe_down_quat(R), 5.0)
+    image = UltrasoundProbe(model).render(data).image
+    assert image.shape == (550, 375)
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")  # no fallback to the exact solve
+        fast = confidence_map(image)
+    diff = np.abs(fast - confidence_map(image, method="exact"))
+    assert diff.mean() < 0.01 and diff.max() < 0.05, (diff.mean(), diff.max())
