@@ -92,3 +92,27 @@ def test_home_posture_constant_is_the_keyframe(scene_model):
     from russ_sim.control import HOME_QPOS
 
     np.testing.assert_allclose(scene_model.key("home").qpos[:7], HOME_QPOS, atol=1e-9)
+
+
+def test_elbow_angle_of_a_probe_pose_is_joint4(scene, rng):
+    """The planner's reach check: |q4| from the probe pose alone (law of cosines on the
+    shoulder–wrist distance) equals the joint angle MuJoCo's kinematics used."""
+    from russ_sim.planning import elbow_angle, reachable
+    from russ_sim.planning.reach import JOINT4_LIMIT
+
+    m, d = scene
+    p = m.site("probe").id
+    jids = [m.joint(f"joint{j}").id for j in range(1, 8)]
+    lo, hi = m.jnt_range[jids].T
+    assert abs(hi[3] - JOINT4_LIMIT) < 1e-4  # the reach check uses the model's joint 4 range
+    for _ in range(50):
+        q = rng.uniform(lo, hi)
+        d.qpos[m.jnt_qposadr[jids]] = q
+        mujoco.mj_kinematics(m, d)
+        R = d.site_xmat[p].reshape(3, 3)
+        got = elbow_angle(d.site_xpos[p][None], R[:, 2][None])[0]
+        assert abs(got - abs(q[3])) < 1e-6
+    # a pose just in front of the base at table height needs more elbow than joint 4 has
+    down = np.array([[0.0, 0.0, -1.0]])
+    assert not reachable(np.array([[0.30, 0.0, 0.06]]), down)[0]
+    assert reachable(np.array([[0.60, 0.0, 0.06]]), down)[0]

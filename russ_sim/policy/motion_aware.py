@@ -27,12 +27,14 @@ HOVER_M = 0.03  # approach / leave the skin along the normal from this far out
 TRAVEL_SPEED_M_S = 0.2  # free-space moves of the probe
 TRAVEL_SPEED_RAD_S = 0.8
 CONTACT_N = 1.0  # estimated force above which the probe is on the skin
-SETTLE_S = 0.5  # dwell before the scan starts moving
+SETTLE_S = 0.3  # the force must stay near the target this long before the scan moves
+SETTLE_TOL_N = 0.5  # |F − F_d| counted as settled (junction frames must be steady, not the landing transient)
+SETTLE_MAX_S = 3.0  # start anyway after this long in contact (logged)
 STILL_S = 1.0  # the arm must look still for this long before re-registration
 FRAME_STEP_M = 0.0005  # tracked frames kept every 0.5 mm of probe travel
 FRAME_STRIDE = 2  # tracked images kept at 0.2 mm per pixel
-MARKER_WAIT_S = 3.0
-RESUME_BLEND_M = 0.005  # after a move, the scan blends from the break pose into the plan over this  # longest wait for a full-resolution still to read the marker
+MARKER_WAIT_S = 3.0  # longest wait for a full-resolution still to read the marker
+RESUME_BLEND_M = 0.005  # after a move, the scan blends from the break pose into the plan over this path length
 
 
 class Phase(Enum):
@@ -134,9 +136,11 @@ class MotionAwarePolicy:
         self._home = None
         self._last_conf_t = -1e9
         self._phase_t = 0.0
+        self._contact_since = self._settled_since = None
         self._still_since = None
         self._last_frame_pos = None
         self.planned_length = 0.0
+        self._s_end = np.inf  # arc length where this sweep ends (the path trimmed to the robot's reach)
         self.failure: str | None = None
         self._pending_T_mc = None
         self._resume_pose = None
@@ -149,6 +153,7 @@ class MotionAwarePolicy:
     def _enter(self, phase: Phase, t: float, **detail) -> None:
         self.phase = phase
         self._phase_t = t
+        self._contact_since = self._settled_since = None  # the descent's settling clocks
         self.log(t, phase.value, **detail)
 
     @property
@@ -269,7 +274,19 @@ class MotionAwarePolicy:
         elif ph is Phase.DESCEND:
             p0, R0 = self._start_pose()
             self._target = (p0, R0, c.scan_force_n)
-            if force_est > CONTACT_N and t - self._phase_t > SETTLE_S:
+            if force_est <= CONTACT_N:
+                self._contact_since = None
+            elif self._contact_since is None:
+                self._contact_since = t
+            if abs(force_est - c.scan_force_n) > SETTLE_TOL_N:
+                self._settled_since = None
+            elif self._settled_since is None:
+                self._settled_since = t
+            settled = self._settled_since is not None and t - self._settled_since >= SETTLE_S
+            overdue = self._contact_since is not None and t - self._contact_since >= SETTLE_MAX_S
+            if settled or overdue:
+                if not settled:
+                    self.log(t, "unsettled_start", force_n=float(force_est))
                 self._enter(Phase.SCAN, t, s=self.s, sweep=self.sweep)
                 self._scan_t0 = t
                 self._s0 = self.s
@@ -334,6 +351,27 @@ class MotionAwarePolicy:
         self._phase_t = t
         self.log(t, "registered", rmse_mm=1e3 * float(reg.result.rmse), fitness=float(reg.result.fitness),
                  path_length_mm=1e3 * self.planned_length)
+        self._trim_to_reach(t)
+        if self._s_end <= self.s:
+            self._end_sweep(t, "path start out of the robot's reach")
+
+    def _trim_to_reach(self, t) -> None:
+        """End the sweep where the rest of the path (from s) first needs more elbow than
+        joint 4 has (planning/reach.py): scanning there would ride the limit spring."""
+        from russ_sim.planning import reachable
+
+        tr = self.trajectory
+        z = np.array([(R @ rot_x(r))[:, 2] for R, r in zip(tr.rotations, self.roll)])
+        ok = reachable(tr.positions, z)
+        i0 = int(np.clip(np.searchsorted(tr.arc_length, self.s, side="right") - 1, 0, len(ok) - 1))
+        bad = np.nonzero(~ok[i0:])[0]
+        if len(bad) == 0:
+            self._s_end = float(tr.arc_length[-1])
+            return
+        j = i0 + int(bad[0])
+        self._s_end = float(tr.arc_length[j - 1]) if j > i0 else self.s
+        self.log(t, "path_trimmed", reason="out of the robot's reach", from_mm=1e3 * self._s_end,
+                 planned_mm=1e3 * float(tr.arc_length[-1]))
 
     def _start_approach(self, t) -> None:
         p0, R0, _ = self._pose_at(self.s)
@@ -353,13 +391,13 @@ class MotionAwarePolicy:
 
     def _scan_step(self, obs, info, t, p_now, R_now) -> None:
         c = self.config
-        tr = self.trajectory
-        self.s = min(self._s0 + c.scan_speed_m_s * (t - self._scan_t0), float(tr.arc_length[-1]))
+        self.s = min(self._s0 + c.scan_speed_m_s * (t - self._scan_t0), self._s_end)
         p, R, i = self._pose_at(self.s)
         if self._resume_pose is not None:  # blend from the break pose into the plan
             u = min((self.s - self._s0) / RESUME_BLEND_M, 1.0)
-            p = (1 - u) * self._resume_pose[:3, 3] + u * p
-            R = _slerp_R(self._resume_pose[:3, :3], R, u)
+            w = u * u * (3.0 - 2.0 * u)  # smoothstep: no velocity step in the target at either end
+            p = (1 - w) * self._resume_pose[:3, 3] + w * p
+            R = _slerp_R(self._resume_pose[:3, :3], R, w)
             if u >= 1.0:
                 self._resume_pose = None
         self._target = (p, R, c.scan_force_n)
@@ -394,7 +432,7 @@ class MotionAwarePolicy:
                 self._target = (p_now.copy(), R_now.copy(), 0.0)
                 self._enter(Phase.STOPPED, t)
                 return
-        if self.s >= tr.arc_length[-1] - 1e-9:
+        if self.s >= self._s_end - 1e-9:
             self.sweep_complete = True
             up = p - HOVER_M * 3 * R[:, 2]
             self._segment = Segment(p, R, up, R, t)
@@ -466,6 +504,9 @@ class MotionAwarePolicy:
         self.s = self._break_s
         self._last_frame_pos = None
         self._resume_pose = T_mc @ self._break_pose
+        self._trim_to_reach(t)
+        if self._s_end - self.s < FRAME_STEP_M:
+            return self._end_sweep(t, "break point out of the robot's reach after the move")
         p0, R0 = self._start_pose()
         hover = p0 - HOVER_M * R0[:, 2]
         self._segment = Segment(self._target[0], self._target[1], hover, R0, t)
