@@ -184,3 +184,32 @@ def test_fast_default_meets_the_accuracy_goal_on_a_twin_frame():
         fast = confidence_map(image)
     diff = np.abs(fast - confidence_map(image, method="exact"))
     assert diff.mean() < 0.01 and diff.max() < 0.05, (diff.mean(), diff.max())
+
+
+def test_fused_image_stencil_matches_edge_weights_then_fine_stencil():
+    from russ_sim.sensors import _confidence_mg as mg
+    from russ_sim.sensors.confidence import EPSILON
+
+    for img in (speckle_image((60, 41), shadow_cols=10), np.full((7, 5), 3.0),
+                np.random.default_rng(4).uniform(size=(3, 2))):
+        ref = mg.fine_stencil(*edge_weights(img))
+        H, W = img.shape
+        out = [np.full((W, H - 2), np.nan) for _ in range(6)]
+        mg.image_stencil(np.asarray(img, dtype=np.float64), 2.0, 90.0, 0.05, EPSILON, *out, np.empty((5, W, H)))
+        for a, b in zip(out, ref):
+            assert np.allclose(a, b, rtol=1e-12, atol=1e-300)
+
+
+def test_reused_workspace_gives_the_same_maps():
+    # The fast path keeps its arrays between calls (per shape and thread): alternating two
+    # frames must give each frame's own map, the same as in a fresh process.
+    from russ_sim.sensors import confidence as cf
+
+    a, b = speckle_image((80, 50), seed=2, shadow_cols=12), speckle_image((80, 50), seed=3)
+    cf._workspaces.by_shape = {}
+    first_a = confidence_map(a)
+    first_b = confidence_map(b)
+    assert np.array_equal(confidence_map(a), first_a) and np.array_equal(confidence_map(b), first_b)
+    assert not np.array_equal(first_a, first_b)
+    for img, fast in ((a, first_a), (b, first_b)):
+        assert np.abs(fast - confidence_map(img, method="exact")).max() < 0.05

@@ -115,7 +115,7 @@ def write_bench(path: Path, repeats: int = 10, episode_s: float = 20.0) -> dict:
         "timings_ms_median": t,
         "episode": episode_real_time_factor(sim_s=episode_s) if episode_s > 0 else None,
         "settings": {"repeats": repeats, "torch_threads": 1, "camera": "512x384", "bmode": "375x550",
-                     "confidence_tol": 1e-6},
+                     "confidence_tol": __import__("russ_sim.sensors.confidence", fromlist=["TOL"]).TOL},
         "machine": {"cpu_count": os.cpu_count(), "platform": platform.platform(), "python": platform.python_version(),
                     "mujoco": mujoco.__version__, "torch": torch.__version__,
                     "load_average_1min": os.getloadavg()[0]},

@@ -19,6 +19,11 @@ below (Dendy's black-box idea, coarsened in x only) is O(N) in setup and cycle.
   * the V-cycle is symmetric (forward strips before, backward after), so it
     preconditions conjugate gradients.
 
+Per frame the cost is setup plus iterations. Setup: the edge weights are computed and the
+fine stencil assembled in compiled passes (numpy's vectorised exp in between), and every
+level's arrays live in a Workspace kept per image shape (fresh multi-MB arrays cost page
+faults on every frame); the whole V-cycle is one compiled call over typed lists of levels.
+
 Arrays are stored column-major as [column, row] so each vertical chain is contiguous.
 A level's stencil (symmetric, 9-point) is five arrays: C (diagonal) and the positive
 couplings S (r, r+1), E (c, c+1), SE (r, c)–(r+1, c+1), NE (r, c)–(r−1, c+1).
@@ -28,6 +33,7 @@ from __future__ import annotations
 
 import numpy as np
 from numba import njit
+from numba.typed import List
 
 
 @njit(cache=True)
@@ -68,30 +74,139 @@ def fine_stencil(wv, wh, wd1, wd2):
 
 
 @njit(cache=True)
-def line_factor(C, S):
-    """Thomas factors of every column's tridiagonal chain (diag C, off-diagonal −S)."""
-    m, n = C.shape
-    cp = np.empty((m, n))
-    inv = np.empty((m, n))
-    for c in range(m):
-        inv[c, 0] = 1.0 / C[c, 0]
-        cp[c, 0] = -S[c, 0] * inv[c, 0]
-        for r in range(1, n):
-            inv[c, r] = 1.0 / (C[c, r] + S[c, r - 1] * cp[c, r - 1])
-            cp[c, r] = -S[c, r] * inv[c, r]
-    return cp, inv
+def _edge_exponents(image, alpha, beta, gamma, a, e):
+    """Steps 1–3 of confidence.edge_weights: e[k, c, i] = −β·s for the edges of image node
+    (i, c): k = 0 down, 1 right, 2 down-right, 3 (i, c+1)–(i+1, c). `a` is (W, H) scratch
+    (the weighted image, transposed)."""
+    H, W = image.shape
+    lo = image[0, 0]
+    hi = image[0, 0]
+    for i in range(H):
+        for c in range(W):
+            v = image[i, c]
+            lo = min(lo, v)
+            hi = max(hi, v)
+    scale = 1.0 / (hi - lo) if hi > lo else 0.0
+    step = 1.0 / (H - 1)
+    for i in range(H):
+        att = 1.0 - np.exp(-alpha * (i * step))
+        for c in range(W):
+            a[c, i] = ((image[i, c] - lo) * scale) * att
+    vmax = 0.0  # largest vertical difference
+    dmax = 0.0  # largest non-vertical difference
+    e[:] = 0.0
+    for c in range(W):
+        for i in range(H - 1):
+            v = abs(a[c, i + 1] - a[c, i])
+            e[0, c, i] = v
+            vmax = max(vmax, v)
+        if c + 1 < W:
+            for i in range(H):
+                v = abs(a[c + 1, i] - a[c, i])
+                e[1, c, i] = v
+                dmax = max(dmax, v)
+            for i in range(H - 1):
+                v1 = abs(a[c + 1, i + 1] - a[c, i])
+                v2 = abs(a[c, i + 1] - a[c + 1, i])
+                e[2, c, i] = v1
+                e[3, c, i] = v2
+                dmax = max(dmax, max(v1, v2))
+    s1 = max(vmax, dmax)
+    k1 = 1.0 / s1 if s1 > 0 else 1.0
+    s2 = max(vmax * k1, dmax * k1 + gamma)
+    k2 = 1.0 / s2 if s2 > 0 else 1.0
+    for c in range(W):
+        for i in range(H - 1):
+            e[0, c, i] = -beta * ((e[0, c, i] * k1) * k2)
+        if c + 1 < W:
+            for i in range(H):
+                e[1, c, i] = -beta * ((e[1, c, i] * k1 + gamma) * k2)
+            for i in range(H - 1):
+                e[2, c, i] = -beta * ((e[2, c, i] * k1 + gamma) * k2)
+                e[3, c, i] = -beta * ((e[3, c, i] * k1 + gamma) * k2)
 
 
 @njit(cache=True)
-def strip_factor(C, S, E, SE, NE):
-    """Block-Thomas factors of every two-column strip (c, c+1), c = 0 … m−2.
+def _assemble(e, eps, C, S, E, SE, NE, b):
+    """fine_stencil from the edge weights e[k, c, i] − eps (layout of _edge_exponents)."""
+    W = e.shape[1]
+    H = e.shape[2]
+    n = H - 2
+    C[:] = 0.0
+    b[:] = 0.0
+    for c in range(W):
+        for i in range(H - 1):
+            wv = e[0, c, i] + eps
+            if i >= 1:
+                C[c, i - 1] += wv
+                if i + 1 <= n:
+                    S[c, i - 1] = wv
+            else:
+                b[c, 0] += wv
+            if i + 1 <= n:
+                C[c, i] += wv
+            if c + 1 < W:
+                wd1 = e[2, c, i] + eps  # (i, c)–(i+1, c+1)
+                wd2 = e[3, c, i] + eps  # (i, c+1)–(i+1, c)
+                if i >= 1:
+                    C[c, i - 1] += wd1
+                    C[c + 1, i - 1] += wd2
+                    if i + 1 <= n:
+                        SE[c, i - 1] = wd1
+                else:
+                    b[c + 1, 0] += wd1
+                    b[c, 0] += wd2
+                if i + 1 <= n:
+                    C[c + 1, i] += wd1
+                    C[c, i] += wd2
+                    NE[c, i] = wd2  # (c, r=i) – (c+1, r−1)
+                if i >= 1:
+                    wh = e[1, c, i] + eps
+                    C[c, i - 1] += wh
+                    C[c + 1, i - 1] += wh
+                    E[c, i - 1] = wh
+        S[c, n - 1] = 0.0
+        SE[c, n - 1] = 0.0
+        NE[c, 0] = 0.0
+    for r in range(n):
+        E[W - 1, r] = 0.0
+        SE[W - 1, r] = 0.0
+        NE[W - 1, r] = 0.0
+
+
+def image_stencil(image, alpha, beta, gamma, eps, C, S, E, SE, NE, b, e):
+    """Steps 1–4 of confidence.edge_weights fused with fine_stencil, written into the given
+    (W, H−2) arrays; `e` is (5, W, H) scratch. Same numbers as
+    fine_stencil(*confidence.edge_weights(image)) up to rounding. The exponentials are
+    numpy's (vectorised: 6× numba's scalar exp, measured)."""
+    _edge_exponents(image, alpha, beta, gamma, e[4], e[:4])
+    np.exp(e[:4], out=e[:4])
+    _assemble(e[:4], eps, C, S, E, SE, NE, b)
+
+
+@njit(cache=True)
+def line_factor(C, S, c, cp, inv):
+    """Thomas factors of column c's tridiagonal chain (diag C, off-diagonal −S) into cp, inv."""
+    n = C.shape[1]
+    inv[0] = 1.0 / C[c, 0]
+    cp[0] = -S[c, 0] * inv[0]
+    for r in range(1, n):
+        inv[r] = 1.0 / (C[c, r] + S[c, r - 1] * cp[r - 1])
+        cp[r] = -S[c, r] * inv[r]
+
+
+@njit(cache=True)
+def strip_factor_into(C, S, E, SE, NE, f):
+    """Block-Thomas factors of the two-column strips (c, c+1), c = 0, 2, 4, …, as
+    f[c // 2, r, 0:7] (one contiguous record per block row).
 
     Unknowns per row u_r = (x[c, r], x[c+1, r]); D_r = [[C_c, −E], [−E, C_c+1]],
     L_r (to u_{r−1}) = [[−S_c, −NE_c], [−SE_c, −S_c+1]] (at r−1 / r), U_r = L_{r+1}ᵀ.
     Stores Dp_r⁻¹ (symmetric: a00, a01, a11) and G_r = Dp_r⁻¹ U_r (g00 … g11)."""
     m, n = C.shape
-    f = np.zeros((7, max(m - 1, 1), n))
-    for c in range(m - 1):
+    for j in range(m // 2):
+        c = 2 * j
+        g00 = g01 = g10 = g11 = 0.0
         for r in range(n):
             d00 = C[c, r]
             d01 = -E[c, r]
@@ -101,7 +216,6 @@ def strip_factor(C, S, E, SE, NE):
                 l01 = -NE[c, r]
                 l10 = -SE[c, r - 1]
                 l11 = -S[c + 1, r - 1]
-                g00, g01, g10, g11 = f[3, c, r - 1], f[4, c, r - 1], f[5, c, r - 1], f[6, c, r - 1]
                 d00 -= l00 * g00 + l01 * g10
                 d01 -= l00 * g01 + l01 * g11
                 d11 -= l10 * g01 + l11 * g11
@@ -109,25 +223,37 @@ def strip_factor(C, S, E, SE, NE):
             a00 = d11 * inv_det
             a01 = -d01 * inv_det
             a11 = d00 * inv_det
-            f[0, c, r] = a00
-            f[1, c, r] = a01
-            f[2, c, r] = a11
+            f[j, r, 0] = a00
+            f[j, r, 1] = a01
+            f[j, r, 2] = a11
             if r < n - 1:
                 u00 = -S[c, r]
                 u01 = -SE[c, r]
                 u10 = -NE[c, r + 1]
                 u11 = -S[c + 1, r]
-                f[3, c, r] = a00 * u00 + a01 * u10
-                f[4, c, r] = a00 * u01 + a01 * u11
-                f[5, c, r] = a01 * u00 + a11 * u10
-                f[6, c, r] = a01 * u01 + a11 * u11
+                g00 = a00 * u00 + a01 * u10
+                g01 = a00 * u01 + a01 * u11
+                g10 = a01 * u00 + a11 * u10
+                g11 = a01 * u01 + a11 * u11
+            else:
+                g00 = g01 = g10 = g11 = 0.0
+            f[j, r, 3] = g00
+            f[j, r, 4] = g01
+            f[j, r, 5] = g10
+            f[j, r, 6] = g11
+
+
+def strip_factor(C, S, E, SE, NE):
+    f = np.empty((max(C.shape[0] // 2, 1), C.shape[1], 7))
+    strip_factor_into(C, S, E, SE, NE, f)
     return f
 
 
 @njit(cache=True)
 def _relax_strip(C, S, E, SE, NE, f, b, x, c, y0, y1):
-    """Exact joint solve of columns c and c+1 with columns c−1 and c+2 held."""
+    """Exact joint solve of columns c and c+1 (c even) with columns c−1 and c+2 held."""
     m, n = C.shape
+    j = c // 2
     for r in range(n):
         s0 = b[c, r]
         if c > 0:
@@ -147,20 +273,20 @@ def _relax_strip(C, S, E, SE, NE, f, b, x, c, y0, y1):
             # s −= L_r y_{r−1}
             s0 += S[c, r - 1] * y0[r - 1] + NE[c, r] * y1[r - 1]
             s1 += SE[c, r - 1] * y0[r - 1] + S[c + 1, r - 1] * y1[r - 1]
-        y0[r] = f[0, c, r] * s0 + f[1, c, r] * s1
-        y1[r] = f[1, c, r] * s0 + f[2, c, r] * s1
+        y0[r] = f[j, r, 0] * s0 + f[j, r, 1] * s1
+        y1[r] = f[j, r, 1] * s0 + f[j, r, 2] * s1
     x[c, n - 1] = y0[n - 1]
     x[c + 1, n - 1] = y1[n - 1]
     for r in range(n - 2, -1, -1):
-        x0 = y0[r] - f[3, c, r] * x[c, r + 1] - f[4, c, r] * x[c + 1, r + 1]
-        x1 = y1[r] - f[5, c, r] * x[c, r + 1] - f[6, c, r] * x[c + 1, r + 1]
+        x0 = y0[r] - f[j, r, 3] * x[c, r + 1] - f[j, r, 4] * x[c + 1, r + 1]
+        x1 = y1[r] - f[j, r, 5] * x[c, r + 1] - f[j, r, 6] * x[c + 1, r + 1]
         x[c, r] = x0
         x[c + 1, r] = x1
 
 
 @njit(cache=True)
 def _relax_column(C, S, E, SE, NE, cp, inv, b, x, c, y):
-    """Exact solve of column c alone with its neighbours held."""
+    """Exact solve of column c alone with its neighbours held (cp, inv: its chain factors)."""
     m, n = C.shape
     for r in range(n):
         s = b[c, r]
@@ -177,19 +303,19 @@ def _relax_column(C, S, E, SE, NE, cp, inv, b, x, c, y):
             if r > 0:
                 s += NE[c, r] * x[c + 1, r - 1]
         y[r] = s
-    y[0] = y[0] * inv[c, 0]
+    y[0] = y[0] * inv[0]
     for r in range(1, n):
-        y[r] = (y[r] + S[c, r - 1] * y[r - 1]) * inv[c, r]
+        y[r] = (y[r] + S[c, r - 1] * y[r - 1]) * inv[r]
     x[c, n - 1] = y[n - 1]
     for r in range(n - 2, -1, -1):
-        x[c, r] = y[r] - cp[c, r] * x[c, r + 1]
+        x[c, r] = y[r] - cp[r] * x[c, r + 1]
 
 
 @njit(cache=True)
 def relax_strips(C, S, E, SE, NE, cp, inv, f, b, x, reverse, y0, y1):
     """Block Gauss–Seidel over the strips (0, 1), (2, 3), …; with an odd column count the
-    last column is solved alone. `reverse` runs the blocks backwards (the adjoint sweep,
-    for a symmetric V-cycle)."""
+    last column is solved alone (cp, inv: its chain factors). `reverse` runs the blocks
+    backwards (the adjoint sweep, for a symmetric V-cycle)."""
     m = C.shape[0]
     nb = (m + 1) // 2
     for k in range(nb):
@@ -250,8 +376,9 @@ def residual(C, S, E, SE, NE, b, x, out):
 
 
 @njit(cache=True)
-def interpolation_weights(C, S, E, SE, NE):
-    """Odd column i takes pw·(column i−1) + pe·(column i+1), row by row.
+def interpolation_weights_into(C, S, E, SE, NE, pw, pe):
+    """Odd column i takes pw·(column i−1) + pe·(column i+1), row by row; even columns are
+    coarse points (pw = 1, pe = 0), so (pw, pe) are also the two parent weights of a node.
 
     The weights follow Schaffer's semicoarsening (SIAM J. Sci. Comput. 20(1), 1998): solve
     the odd column's own vertical chain with its west (east) couplings as the source, so a
@@ -262,9 +389,11 @@ def interpolation_weights(C, S, E, SE, NE):
     is interpolated exactly next to the seeded rows too.
     """
     m, n = C.shape
-    pw = np.zeros((m, n))
-    pe = np.zeros((m, n))
     cp = np.empty(n)
+    for i in range(0, m, 2):
+        for r in range(n):
+            pw[i, r] = 1.0
+            pe[i, r] = 0.0
     for i in range(1, m, 2):
         for r in range(n):
             west = E[i - 1, r]
@@ -293,6 +422,11 @@ def interpolation_weights(C, S, E, SE, NE):
         for r in range(n - 2, -1, -1):
             pw[i, r] -= cp[r] * pw[i, r + 1]
             pe[i, r] -= cp[r] * pe[i, r + 1]
+
+
+def interpolation_weights(C, S, E, SE, NE):
+    pw, pe = np.empty(C.shape), np.empty(C.shape)
+    interpolation_weights_into(C, S, E, SE, NE, pw, pe)
     return pw, pe
 
 
@@ -319,7 +453,8 @@ def _entry(C, S, E, SE, NE, c, r, dc, dr):
 @njit(cache=True)
 def _ap_column(C, S, E, SE, NE, W1, W2, c, out):
     """Row c of A·P: fine column c against coarse columns c//2 − 1 … c//2 + 2, as
-    out[dr + 1, G − c//2 + 1, r] (a small buffer, reused: the full A·P no longer fits cache)."""
+    out[dr + 1, G − c//2 + 1, r] (a small buffer, reused: the full A·P does not fit cache).
+    Node g's parents are column g//2 with weight W1 and g//2 + 1 with weight W2."""
     m, n = C.shape
     out[:] = 0.0
     base = c // 2
@@ -367,34 +502,22 @@ def _ap_column(C, S, E, SE, NE, W1, W2, c, out):
 
 
 @njit(cache=True)
-def galerkin(C, S, E, SE, NE, pw, pe):
+def galerkin_into(C, S, E, SE, NE, pw, pe, Cc, Sc, Ec, SEc, NEc):
     """Pᵀ A P on the coarse grid of columns 0, 2, 4, … (a 9-point stencil again).
 
     Per coarse column J: the rows of AP of fine columns 2J−1, 2J, 2J+1 (each fine node
     against coarse columns c//2 − 1 … c//2 + 2), then Pᵀ(AP) for the five stored
-    directions only. Node g's parents are column g//2 with weight W1 and, for odd columns,
-    g//2 + 1 with weight W2."""
+    directions only (pw, pe as from interpolation_weights: the parent weights)."""
     m, n = C.shape
     mc = (m + 1) // 2
-    W1 = np.ones((m, n))
-    W2 = np.zeros((m, n))
-    for c in range(1, m, 2):
-        W1[c] = pw[c]
-        if c + 1 < m:
-            W2[c] = pe[c]
     prev = np.zeros((3, 4, n))  # AP row of column 2J − 1
     cur = np.zeros((3, 4, n))
     nxt = np.zeros((3, 4, n))
-    Cc = np.zeros((mc, n))
-    Sc = np.zeros((mc, n))
-    Ec = np.zeros((mc, n))
-    SEc = np.zeros((mc, n))
-    NEc = np.zeros((mc, n))
     for J in range(mc):
         c = 2 * J
-        _ap_column(C, S, E, SE, NE, W1, W2, c, cur)
+        _ap_column(C, S, E, SE, NE, pw, pe, c, cur)
         if c + 1 < m:
-            _ap_column(C, S, E, SE, NE, W1, W2, c + 1, nxt)
+            _ap_column(C, S, E, SE, NE, pw, pe, c + 1, nxt)
         for r in range(n):
             # f = 2J (weight 1, base J), 2J−1 (pe, base J−1), 2J+1 (pw, base J)
             cc = cur[1, 1, r]
@@ -419,7 +542,13 @@ def galerkin(C, S, E, SE, NE, pw, pe):
             SEc[J, r] = -se
             NEc[J, r] = -ne
         prev, nxt = nxt, prev
-    return Cc, Sc, Ec, SEc, NEc
+
+
+def galerkin(C, S, E, SE, NE, pw, pe):
+    shape = ((C.shape[0] + 1) // 2, C.shape[1])
+    out = tuple(np.empty(shape) for _ in range(5))
+    galerkin_into(C, S, E, SE, NE, pw, pe, *out)
+    return out
 
 
 @njit(cache=True)
@@ -454,46 +583,98 @@ def _prolong_add(ec, pw, pe, x):
                 x[c, r] += v
 
 
-class Hierarchy:
-    """Every level's stencil, line factors and interpolation weights for one frame."""
+@njit(cache=True)
+def _setup(Cs, Ss, Es, SEs, NEs, cps, invs, fs, pws, pes):
+    """Every level below the finest: interpolation, Galerkin operator, smoother factors."""
+    L = len(Cs)
+    for k in range(L):
+        C, S, E, SE, NE = Cs[k], Ss[k], Es[k], SEs[k], NEs[k]
+        m = C.shape[0]
+        if m % 2 == 1:  # a lone last column (and the coarsest level): chain factors
+            line_factor(C, S, m - 1, cps[k], invs[k])
+        if k == L - 1:
+            break
+        strip_factor_into(C, S, E, SE, NE, fs[k])
+        interpolation_weights_into(C, S, E, SE, NE, pws[k], pes[k])
+        galerkin_into(C, S, E, SE, NE, pws[k], pes[k], Cs[k + 1], Ss[k + 1], Es[k + 1], SEs[k + 1], NEs[k + 1])
 
-    def __init__(self, C, S, E, SE, NE):
-        self.levels = []
-        while True:
-            # the chain factors serve only a lone column: the coarsest level and, with an
-            # odd column count, the last one (the strip smoother covers the others)
-            cp, inv = np.empty(C.shape), np.empty(C.shape)
-            if C.shape[0] % 2 == 1:
-                cp[-1:], inv[-1:] = line_factor(C[-1:], S[-1:])
-            if C.shape[0] == 1:
-                self.levels.append((C, S, E, SE, NE, cp, inv, None, None, None))
-                break
-            pw, pe = interpolation_weights(C, S, E, SE, NE)
-            self.levels.append((C, S, E, SE, NE, cp, inv, strip_factor(C, S, E, SE, NE), pw, pe))
-            C, S, E, SE, NE = galerkin(C, S, E, SE, NE, pw, pe)
-        # per level: right-hand side, correction, residual (level 0 uses the caller's b, x)
-        self._work = [tuple(np.zeros(lv[0].shape) for _ in range(3)) for lv in self.levels]
-        n = self.levels[0][0].shape[1]
-        self._y0, self._y1 = np.empty(n), np.empty(n)
+
+@njit(cache=True)
+def _v_cycle(Cs, Ss, Es, SEs, NEs, cps, invs, fs, pws, pes, bs, xs, rs, b0, x0, y0, y1):
+    """One symmetric V(1,1)-cycle from a zero guess: x0 ≈ A⁻¹ b0 (finest level); the
+    coarser levels use bs[k], xs[k] (k ≥ 1) and every level rs[k] as scratch."""
+    L = len(Cs)
+    for k in range(L):
+        C, S, E, SE, NE = Cs[k], Ss[k], Es[k], SEs[k], NEs[k]
+        b = b0 if k == 0 else bs[k]
+        x = x0 if k == 0 else xs[k]
+        x[:] = 0.0
+        if k == L - 1:  # one column: the chain solve is exact
+            _relax_column(C, S, E, SE, NE, cps[k], invs[k], b, x, 0, y0)
+            break
+        relax_strips(C, S, E, SE, NE, cps[k], invs[k], fs[k], b, x, False, y0, y1)
+        residual(C, S, E, SE, NE, b, x, rs[k])
+        _restrict(rs[k], pws[k], pes[k], bs[k + 1])
+    for k in range(L - 2, -1, -1):
+        C, S, E, SE, NE = Cs[k], Ss[k], Es[k], SEs[k], NEs[k]
+        b = b0 if k == 0 else bs[k]
+        x = x0 if k == 0 else xs[k]
+        _prolong_add(xs[k + 1], pws[k], pes[k], x)
+        relax_strips(C, S, E, SE, NE, cps[k], invs[k], fs[k], b, x, True, y0, y1)
+
+
+class Workspace:
+    """Every level's arrays for one fine-grid shape (m columns × n rows), allocated once:
+    fresh large arrays cost page faults on every frame (measured: several ms per frame)."""
+
+    def __init__(self, m: int, n: int):
+        self.shape = (m, n)
+        sizes = [m]
+        while sizes[-1] > 1:
+            sizes.append((sizes[-1] + 1) // 2)
+        lists = {k: List() for k in ("C", "S", "E", "SE", "NE", "cp", "inv", "f", "pw", "pe", "b", "x", "r")}
+        for mk in sizes:
+            for k in ("C", "S", "E", "SE", "NE", "pw", "pe", "b", "x", "r"):
+                lists[k].append(np.zeros((mk, n)))
+            lists["cp"].append(np.zeros(n))
+            lists["inv"].append(np.zeros(n))
+            lists["f"].append(np.zeros((max(mk // 2, 1), n, 7)))
+        self.lists = lists
+        self.y0, self.y1 = np.empty(n), np.empty(n)
+        self.scratch = np.empty((5, m, n + 2))  # edge weights and the weighted image (image_stencil)
+        self.rhs = np.empty((m, n))
+        self.cg = tuple(np.empty((m, n)) for _ in range(4))  # r, z, p, Ap of conjugate gradients
+
+    def fine(self):
+        """The finest level's stencil arrays (C, S, E, SE, NE) and the right-hand side."""
+        L = self.lists
+        return L["C"][0], L["S"][0], L["E"][0], L["SE"][0], L["NE"][0], self.rhs
+
+
+class Hierarchy:
+    """Every level's stencil, smoother factors and interpolation weights for one frame.
+
+    With a Workspace whose finest stencil arrays are C … NE themselves, nothing is
+    allocated or copied (the fast path); otherwise the fine stencil is copied in."""
+
+    def __init__(self, C, S, E, SE, NE, workspace: Workspace | None = None):
+        ws = workspace if workspace is not None else Workspace(*C.shape)
+        L = ws.lists
+        for key, arr in zip(("C", "S", "E", "SE", "NE"), (C, S, E, SE, NE)):
+            if L[key][0] is not arr:
+                L[key][0][:] = arr
+        _setup(L["C"], L["S"], L["E"], L["SE"], L["NE"], L["cp"], L["inv"], L["f"], L["pw"], L["pe"])
+        self.ws = ws
+        self.levels = [tuple(L[k][i] for k in ("C", "S", "E", "SE", "NE")) for i in range(len(L["C"]))]
+
+    def v_cycle_into(self, b: np.ndarray, x: np.ndarray) -> None:
+        """x = V-cycle(b): one symmetric V(1,1)-cycle from a zero guess, an SPD
+        approximation of A⁻¹ b. x, b: C-contiguous (m, n) float64; b is not changed."""
+        L = self.ws.lists
+        _v_cycle(L["C"], L["S"], L["E"], L["SE"], L["NE"], L["cp"], L["inv"], L["f"], L["pw"], L["pe"],
+                 L["b"], L["x"], L["r"], b, x, self.ws.y0, self.ws.y1)
 
     def v_cycle(self, b: np.ndarray) -> np.ndarray:
-        """One symmetric V(1,1)-cycle from a zero guess: an SPD approximation of A⁻¹ b."""
-        x = np.zeros_like(b)
-        self._cycle(0, b, x)
+        x = np.empty_like(b)
+        self.v_cycle_into(np.ascontiguousarray(b, dtype=np.float64), x)
         return x
-
-    def _cycle(self, k, b, x):
-        C, S, E, SE, NE, cp, inv, f, pw, pe = self.levels[k]
-        y0, y1 = self._y0, self._y1
-        if pw is None:  # one column: the chain solve is exact
-            _relax_column(C, S, E, SE, NE, cp, inv, b, x, 0, y0)
-            return
-        relax_strips(C, S, E, SE, NE, cp, inv, f, b, x, False, y0, y1)
-        res = self._work[k][2]
-        residual(C, S, E, SE, NE, b, x, res)
-        bc, xc = self._work[k + 1][0], self._work[k + 1][1]
-        _restrict(res, pw, pe, bc)
-        xc[:] = 0.0
-        self._cycle(k + 1, bc, xc)
-        _prolong_add(xc, pw, pe, x)
-        relax_strips(C, S, E, SE, NE, cp, inv, f, b, x, True, y0, y1)

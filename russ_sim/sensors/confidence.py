@@ -30,6 +30,7 @@ Two solvers of the SAME linear system:
 
 from __future__ import annotations
 
+import threading
 import warnings
 from typing import NamedTuple
 
@@ -107,10 +108,9 @@ def confidence_map(
     if method not in METHODS:
         raise ValueError(f"method must be one of {METHODS}, got {method!r}")
     a = _check_image(image)
-    w = edge_weights(a, alpha, beta, gamma)
     H, W = a.shape
     if method == "exact":
-        x = _solve_exact(w, H, W)
+        x = _solve_exact(edge_weights(a, alpha, beta, gamma), H, W)
     else:
         x0 = None
         if initial is not None:
@@ -118,7 +118,7 @@ def confidence_map(
             if initial.shape != a.shape:
                 raise ValueError(f"initial must have the image's shape {a.shape}, got {initial.shape}")
             x0 = np.ascontiguousarray(initial[1:-1])
-        x, _ = _solve_fast(w, H, W, tol, x0)
+        x, _ = _solve_fast_image(a, alpha, beta, gamma, tol, x0)
     out = np.empty((H, W), dtype=np.float32)
     out[0] = 1.0
     out[-1] = 0.0
@@ -172,17 +172,60 @@ def _solve_exact(w: EdgeWeights, H: int, W: int) -> np.ndarray:
     return x.reshape(n_rows, W)
 
 
+_workspaces = threading.local()  # per thread: {fine-grid shape: mg.Workspace}
+
+
+def _workspace(W: int, n: int) -> mg.Workspace:
+    cache = getattr(_workspaces, "by_shape", None)
+    if cache is None:
+        cache = _workspaces.by_shape = {}
+    ws = cache.get((W, n))
+    if ws is None:
+        if len(cache) >= 4:  # a few image shapes at most in practice; bound the memory
+            cache.clear()
+        ws = cache[(W, n)] = mg.Workspace(W, n)
+    return ws
+
+
 def _solve_fast(w: EdgeWeights, H: int, W: int, tol: float, x0: np.ndarray | None) -> tuple[np.ndarray, int]:
     """Multigrid-preconditioned CG on the same system (see _confidence_mg); returns the
     solution over the unseeded rows and the CG iteration count (−1: exact fallback)."""
-    C, S, E, SE, NE, b = mg.fine_stencil(w.vertical, w.horizontal, w.diag_down_right, w.diag_down_left)
-    hierarchy = mg.Hierarchy(C, S, E, SE, NE)
-    x = np.zeros_like(b) if x0 is None else np.ascontiguousarray(x0.T)
-    r = np.empty_like(b)
+    ws = _workspace(W, H - 2)
+    C, S, E, SE, NE, b = ws.fine()
+    for dst, src in zip((C, S, E, SE, NE, b), mg.fine_stencil(w.vertical, w.horizontal, w.diag_down_right,
+                                                                w.diag_down_left)):
+        dst[:] = src
+    x, iterations = _pcg(ws, tol, x0)
+    if iterations < 0:
+        return _solve_exact(w, H, W), -1
+    return x, iterations
+
+
+def _solve_fast_image(a: np.ndarray, alpha: float, beta: float, gamma: float, tol: float,
+                      x0: np.ndarray | None) -> tuple[np.ndarray, int]:
+    """As _solve_fast, with the edge weights computed in the same compiled pass that
+    assembles the stencil (same numbers as edge_weights + fine_stencil, to rounding)."""
+    H, W = a.shape
+    ws = _workspace(W, H - 2)
+    C, S, E, SE, NE, b = ws.fine()
+    mg.image_stencil(np.ascontiguousarray(a, dtype=np.float64), alpha, beta, gamma, EPSILON,
+                     C, S, E, SE, NE, b, ws.scratch)
+    x, iterations = _pcg(ws, tol, x0)
+    if iterations < 0:
+        return _solve_exact(edge_weights(a, alpha, beta, gamma), H, W), -1
+    return x, iterations
+
+
+def _pcg(ws: mg.Workspace, tol: float, x0: np.ndarray | None) -> tuple[np.ndarray, int]:
+    """CG on the workspace's fine stencil, preconditioned by one V-cycle per iteration.
+    Returns x (rows × columns, a new array) and the iteration count (−1: not converged)."""
+    C, S, E, SE, NE, b = ws.fine()
+    hierarchy = mg.Hierarchy(C, S, E, SE, NE, workspace=ws)
+    r, z, p, Ap = ws.cg
+    x = np.zeros_like(b) if x0 is None else np.array(x0.T, dtype=np.float64, order="C")
     mg.residual(C, S, E, SE, NE, b, x, r)
-    z = hierarchy.v_cycle(r)
-    p = z.copy()
-    Ap = np.empty_like(b)
+    hierarchy.v_cycle_into(r, z)
+    p[:] = z
     rz = _dot(r, z)
     stop = tol * tol * _dot(b, b)
     iterations = 0
@@ -190,11 +233,11 @@ def _solve_fast(w: EdgeWeights, H: int, W: int, tol: float, x0: np.ndarray | Non
     while rr > stop:
         if iterations == MAX_ITERATIONS:
             warnings.warn(f"confidence_map: fast solver did not reach tol={tol} in {MAX_ITERATIONS} iterations; "
-                          "used the exact solve", RuntimeWarning, stacklevel=3)
-            return _solve_exact(w, H, W), -1
+                          "used the exact solve", RuntimeWarning, stacklevel=4)
+            return x.T, -1
         step = rz / mg.apply_operator_dot(C, S, E, SE, NE, p, Ap)
         rr = _cg_update(step, p, Ap, x, r)
-        z = hierarchy.v_cycle(r)
+        hierarchy.v_cycle_into(r, z)
         rz_new = _dot(r, z)
         _xpay(z, rz_new / rz, p)  # p = z + β p
         rz = rz_new
