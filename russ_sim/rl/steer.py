@@ -27,6 +27,10 @@ Action (Box(2), clipped to ±1): [lateral velocity (probe y, ±`max_lateral_m_s`
 rate (±`max_force_rate_n_s`)], held for `decision_steps` control steps, each turned into
 the env's 7-d normalised delta action (the along-arm scan motion added by the wrapper).
 
+Defaults: 10 control steps per decision (10 Hz), 30 decisions (3 s of scanning), ±60 mm/s
+across, ±20 N/s, scan 12 mm/s, start offset ±12 mm, start force 1–9 N, F* = the config's
+`target_force_n` (5 N). An episode's return is in [−30, 60].
+
 Placement at reset drives the env through the same delta actions (a scripted approach:
 hover above the start point, then press): it uses the phantom pose from `info` once to
 choose the start, as an operator placing the probe would; the agent never sees it.
@@ -42,6 +46,7 @@ import numpy as np
 from gymnasium import spaces
 
 from russ_sim.bench.contact import probe_down_quat
+from russ_sim.envs.scan_env import WORKSPACE_HIGH, WORKSPACE_LOW
 from russ_sim.phantom import ArmPhantom
 from russ_sim.transforms import quat_to_mat, quat_to_rotvec
 
@@ -135,7 +140,7 @@ class SteerScanTask(gym.Wrapper):
     def _env_step(self, a7: np.ndarray):
         c = self.cfg
         a7 = np.clip(a7, -1.0, 1.0)
-        self._p = self._p + c.delta_translation_m * a7[:3]
+        self._p = np.clip(self._p + c.delta_translation_m * a7[:3], WORKSPACE_LOW, WORKSPACE_HIGH)
         dq = np.empty(4)
         ang = c.delta_rotation_rad * a7[3:6]
         n = float(np.linalg.norm(ang))
