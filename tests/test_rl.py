@@ -12,12 +12,12 @@ pytest.importorskip("stable_baselines3")
 # 500 decisions = 5000 env control steps (50 s simulated): ~45-60 s on 2 loaded cores.
 TIMESTEPS = 500
 EVAL_EPISODES = 5
-# Return of a 30-decision episode is in [−30, 60]. On seeds 10000..10007 (measured):
-# trained 800 decisions 48.7, random 28.9, zero 32.5; an untrained SAC acts like the zero
-# policy (actions ≈ 0), which beats random by ~3.5 — so the margins below also fail an
-# agent that did not learn.
+# Return of a 30-decision episode is in [−30, 60]. Measured on seeds 10000..10004: this
+# test's agent 45.7, random 31.2, zero 29.8; an untrained SAC (1 decision, no update)
+# 35.9 — better than random by 4.8 on 3/5 seeds and than zero by 6.2 — so it fails the
+# margins below, which the trained agent clears by ~5-8 points.
 MARGIN_OVER_RANDOM = 10.0
-MARGIN_OVER_ZERO = 5.0
+MARGIN_OVER_ZERO = 8.0
 
 
 def test_sb3_agent_beats_random_and_zero(tmp_path):
