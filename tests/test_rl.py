@@ -9,7 +9,7 @@ import pytest
 
 pytest.importorskip("stable_baselines3")
 
-# 500 decisions = 5000 env control steps (50 s simulated): ~45-60 s on 2 loaded cores.
+# 500 decisions = 5000 env control steps (50 s simulated): 57-75 s measured on 2 loaded cores.
 TIMESTEPS = 500
 EVAL_EPISODES = 5
 # Return of a 30-decision episode is in [−30, 60]. Measured on seeds 10000..10004: this
