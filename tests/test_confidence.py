@@ -213,3 +213,32 @@ def test_reused_workspace_gives_the_same_maps():
     assert not np.array_equal(first_a, first_b)
     for img, fast in ((a, first_a), (b, first_b)):
         assert np.abs(fast - confidence_map(img, method="exact")).max() < 0.05
+
+
+def test_k_cycle_step_is_the_energy_optimal_combination():
+    # The two inner CG steps of the K-cycle: x = t1·c + t2·d minimising the A-norm error
+    # over span{c, d}, i.e. the residual b − A x is orthogonal to c and to d.
+    from russ_sim.sensors import _confidence_mg as mg
+
+    C, S, E, SE, NE, _ = _random_stencil(30, 12, seed=7)
+    rng = np.random.default_rng(3)
+    b, c, d = (rng.normal(size=C.shape) for _ in range(3))
+    v, w, rt, x = (np.empty_like(b) for _ in range(4))
+    rho1, a1 = mg._k_combine(C, S, E, SE, NE, b, c, v, rt)
+    mg._k_finish(C, S, E, SE, NE, c, v, d, w, rt, rho1, a1, x)
+    Ax = np.empty_like(b)
+    mg.apply_operator(C, S, E, SE, NE, x, Ax)
+    res = b - Ax
+    scale = np.linalg.norm(b)
+    assert abs(np.sum(res * c)) < 1e-10 * scale * np.linalg.norm(c)
+    assert abs(np.sum(res * d)) < 1e-10 * scale * np.linalg.norm(d)
+
+
+def test_k_cycle_preconditioned_cg_reaches_the_exact_solution():
+    from russ_sim.sensors.confidence import _solve_exact, _solve_fast
+
+    img = speckle_image((120, 90), seed=5, shadow_cols=20, lumen=((60, 45), 12))
+    w = edge_weights(img)
+    x, iterations = _solve_fast(w, 120, 90, 1e-10, None)
+    assert iterations > 0
+    assert np.abs(x - _solve_exact(w, 120, 90)).max() < 1e-6

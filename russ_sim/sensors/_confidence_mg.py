@@ -17,7 +17,14 @@ below (Dendy's black-box idea, coarsened in x only) is O(N) in setup and cycle.
   * interpolation: operator-dependent, by solving each odd column's chain (Schaffer);
   * coarse operators: Galerkin, Pᵀ A P, which keeps a 9-point stencil on every level;
   * the V-cycle is symmetric (forward strips before, backward after), so it
-    preconditions conjugate gradients.
+    preconditions conjugate gradients;
+  * the K-cycle used by the fast path (Hierarchy.k_cycle_into) replaces the coarse solve
+    on level 2 by two flexible CG steps preconditioned by the V-cycle from level 2: the
+    coarse levels lose accuracy at every semicoarsening (measured on twin frames, CG
+    iterations to the error goal with an exact solve at level 1, 2, 3, 4: 7, 8, 10, 13;
+    the V-cycle 14), which the inner steps largely recover. Iterations at 1e-5: 9–10
+    (V-cycle 16–17) for 1.25× the cost per cycle; with K on levels 1 or 2+3 instead the
+    total time was no better (flexible CG outside, as the K-cycle is nonlinear).
 
 Per frame the cost is setup plus iterations. Setup: the edge weights are computed and the
 fine stencil assembled in compiled passes (numpy's vectorised exp in between), and every
@@ -34,6 +41,8 @@ from __future__ import annotations
 import numpy as np
 from numba import njit
 from numba.typed import List
+
+K_LEVELS = (2,)  # levels whose problem is solved by two flexible CG steps (K-cycle)
 
 
 @njit(cache=True)
@@ -600,14 +609,14 @@ def _setup(Cs, Ss, Es, SEs, NEs, cps, invs, fs, pws, pes):
 
 
 @njit(cache=True)
-def _v_cycle(Cs, Ss, Es, SEs, NEs, cps, invs, fs, pws, pes, bs, xs, rs, b0, x0, y0, y1):
-    """One symmetric V(1,1)-cycle from a zero guess: x0 ≈ A⁻¹ b0 (finest level); the
-    coarser levels use bs[k], xs[k] (k ≥ 1) and every level rs[k] as scratch."""
+def _v_cycle(Cs, Ss, Es, SEs, NEs, cps, invs, fs, pws, pes, bs, xs, rs, k0, b0, x0, y0, y1):
+    """One symmetric V(1,1)-cycle from a zero guess on levels k0 … L−1: x0 ≈ A_k0⁻¹ b0;
+    the coarser levels use bs[k], xs[k] (k > k0) and every level rs[k] as scratch."""
     L = len(Cs)
-    for k in range(L):
+    for k in range(k0, L):
         C, S, E, SE, NE = Cs[k], Ss[k], Es[k], SEs[k], NEs[k]
-        b = b0 if k == 0 else bs[k]
-        x = x0 if k == 0 else xs[k]
+        b = b0 if k == k0 else bs[k]
+        x = x0 if k == k0 else xs[k]
         x[:] = 0.0
         if k == L - 1:  # one column: the chain solve is exact
             _relax_column(C, S, E, SE, NE, cps[k], invs[k], b, x, 0, y0)
@@ -615,12 +624,70 @@ def _v_cycle(Cs, Ss, Es, SEs, NEs, cps, invs, fs, pws, pes, bs, xs, rs, b0, x0, 
         relax_strips(C, S, E, SE, NE, cps[k], invs[k], fs[k], b, x, False, y0, y1)
         residual(C, S, E, SE, NE, b, x, rs[k])
         _restrict(rs[k], pws[k], pes[k], bs[k + 1])
-    for k in range(L - 2, -1, -1):
+    for k in range(L - 2, k0 - 1, -1):
         C, S, E, SE, NE = Cs[k], Ss[k], Es[k], SEs[k], NEs[k]
-        b = b0 if k == 0 else bs[k]
-        x = x0 if k == 0 else xs[k]
+        b = b0 if k == k0 else bs[k]
+        x = x0 if k == k0 else xs[k]
         _prolong_add(xs[k + 1], pws[k], pes[k], x)
         relax_strips(C, S, E, SE, NE, cps[k], invs[k], fs[k], b, x, True, y0, y1)
+
+
+@njit(cache=True)
+def _down(C, S, E, SE, NE, cp, inv, f, pw, pe, b, x, res, bc, y0, y1):
+    """Pre-smoothing from a zero guess, then the restricted residual into bc."""
+    x[:] = 0.0
+    relax_strips(C, S, E, SE, NE, cp, inv, f, b, x, False, y0, y1)
+    residual(C, S, E, SE, NE, b, x, res)
+    _restrict(res, pw, pe, bc)
+
+
+@njit(cache=True)
+def _up(C, S, E, SE, NE, cp, inv, f, pw, pe, b, x, xc, y0, y1):
+    """The prolonged coarse correction, then the adjoint (backward) smoothing sweep."""
+    _prolong_add(xc, pw, pe, x)
+    relax_strips(C, S, E, SE, NE, cp, inv, f, b, x, True, y0, y1)
+
+
+@njit(cache=True)
+def _k_combine(C, S, E, SE, NE, b, c, v, rt):
+    """First half of a two-step K-cycle: v = A c, rt = b − (c·b / c·v) v; returns
+    (c·v, c·b)."""
+    apply_operator(C, S, E, SE, NE, c, v)
+    m, n = b.shape
+    rho1 = 0.0
+    a1 = 0.0
+    for i in range(m):
+        for j in range(n):
+            rho1 += c[i, j] * v[i, j]
+            a1 += c[i, j] * b[i, j]
+    t = a1 / rho1
+    for i in range(m):
+        for j in range(n):
+            rt[i, j] = b[i, j] - t * v[i, j]
+    return rho1, a1
+
+
+@njit(cache=True)
+def _k_finish(C, S, E, SE, NE, c, v, d, w, rt, rho1, a1, x):
+    """Second half: x = the A-norm-optimal combination of c and d (two flexible CG steps)."""
+    apply_operator(C, S, E, SE, NE, d, w)
+    m, n = c.shape
+    gam = 0.0
+    beta = 0.0
+    a2 = 0.0
+    for i in range(m):
+        for j in range(n):
+            gam += d[i, j] * v[i, j]
+            beta += d[i, j] * w[i, j]
+            a2 += d[i, j] * rt[i, j]
+    rho2 = beta - gam * gam / rho1
+    if rho2 <= 1e-14 * beta:  # d adds nothing new: one step
+        t1, t2 = a1 / rho1, 0.0
+    else:
+        t1, t2 = a1 / rho1 - gam * a2 / (rho1 * rho2), a2 / rho2
+    for i in range(m):
+        for j in range(n):
+            x[i, j] = t1 * c[i, j] + t2 * d[i, j]
 
 
 class Workspace:
@@ -642,6 +709,7 @@ class Workspace:
         self.lists = lists
         self.y0, self.y1 = np.empty(n), np.empty(n)
         self.scratch = np.empty((5, m, n + 2))  # edge weights and the weighted image (image_stencil)
+        self.kscratch = [tuple(np.empty((mk, n)) for _ in range(5)) for mk in sizes]
         self.rhs = np.empty((m, n))
         self.cg = tuple(np.empty((m, n)) for _ in range(4))  # r, z, p, Ap of conjugate gradients
 
@@ -672,9 +740,38 @@ class Hierarchy:
         approximation of A⁻¹ b. x, b: C-contiguous (m, n) float64; b is not changed."""
         L = self.ws.lists
         _v_cycle(L["C"], L["S"], L["E"], L["SE"], L["NE"], L["cp"], L["inv"], L["f"], L["pw"], L["pe"],
-                 L["b"], L["x"], L["r"], b, x, self.ws.y0, self.ws.y1)
+                 L["b"], L["x"], L["r"], 0, b, x, self.ws.y0, self.ws.y1)
 
     def v_cycle(self, b: np.ndarray) -> np.ndarray:
         x = np.empty_like(b)
         self.v_cycle_into(np.ascontiguousarray(b, dtype=np.float64), x)
         return x
+
+    def k_cycle_into(self, b: np.ndarray, x: np.ndarray, k_levels: tuple = K_LEVELS) -> None:
+        """x ≈ A⁻¹ b by a K-cycle: as the V-cycle, but on the levels k_levels (≥ 1) the
+        problem is solved by two flexible-CG steps preconditioned by the cycle from that
+        level down (Notay & Vassilevski, Numer. Linear Algebra Appl. 15, 2008). Nonlinear
+        in b: use it inside flexible CG."""
+        nl = len(self.levels)
+        self._cycle(0, b, x, tuple(k for k in k_levels if 1 <= k <= nl - 2))
+
+    def _cycle(self, k, b, x, k_levels):
+        L, ws = self.ws.lists, self.ws
+        if not any(j > k for j in k_levels):
+            _v_cycle(L["C"], L["S"], L["E"], L["SE"], L["NE"], L["cp"], L["inv"], L["f"], L["pw"], L["pe"],
+                     L["b"], L["x"], L["r"], k, b, x, ws.y0, ws.y1)
+            return
+        lv = (L["C"][k], L["S"][k], L["E"][k], L["SE"][k], L["NE"][k], L["cp"][k], L["inv"][k], L["f"][k],
+              L["pw"][k], L["pe"][k])
+        bc, xc = L["b"][k + 1], L["x"][k + 1]
+        _down(*lv, b, x, L["r"][k], bc, ws.y0, ws.y1)
+        if k + 1 in k_levels:  # two flexible CG steps on level k + 1
+            c, v, d, w, rt = ws.kscratch[k + 1]
+            stencil = (L["C"][k + 1], L["S"][k + 1], L["E"][k + 1], L["SE"][k + 1], L["NE"][k + 1])
+            self._cycle(k + 1, bc, c, k_levels)
+            rho1, a1 = _k_combine(*stencil, bc, c, v, rt)
+            self._cycle(k + 1, rt, d, k_levels)
+            _k_finish(*stencil, c, v, d, w, rt, rho1, a1, xc)
+        else:
+            self._cycle(k + 1, bc, xc, k_levels)
+        _up(*lv, b, x, xc, ws.y0, ws.y1)

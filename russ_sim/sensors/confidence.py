@@ -14,16 +14,17 @@ Defaults α = 2, β = 90, γ = 0.05.
 
 Two solvers of the SAME linear system:
   * "exact": SuperLU direct sparse solve at full resolution (the reference, ~1–3 s);
-  * "fast": conjugate gradients preconditioned by a semicoarsening multigrid V-cycle
-    (column-line smoother, Schaffer interpolation, Galerkin coarse operators; see
-    _confidence_mg), compiled with numba, stopped at a relative residual of `tol`
-    (default 1e-5: 13–17 iterations on twin frames). The stopping rule was chosen on the
-    error against "exact", not on the residual: speckle leaves small pixel islands tied to
-    the rest by ε-weight edges, and the V-cycle under-resolves a smooth depth-band mode
-    across the whole width, near-null modes that the residual understates (at tol 1e-4
-    the mean error is still 0.02–0.03). Measured on four 550×375 twin B-mode frames
-    (scripts/bench_sensors.py and tests/test_confidence.py): tol 1e-5 gives mean 0.0010–
-    0.0018 / max 0.008–0.028; tol 1e-6, 22–26 iterations, mean ≤ 2e-4 / max ≤ 0.007.
+  * "fast": flexible conjugate gradients preconditioned by a semicoarsening multigrid
+    K-cycle (column-strip smoother, Schaffer interpolation, Galerkin coarse operators, two
+    inner CG steps on level 2; see _confidence_mg), compiled with numba, stopped at a
+    relative residual of `tol` (default 1e-5: 9–10 iterations on twin frames; the plain
+    V-cycle needed 16–17). The stopping rule was chosen on the error against "exact", not
+    on the residual: speckle leaves small pixel islands tied to the rest by ε-weight edges,
+    and the coarse levels under-resolve a smooth depth-band mode across the whole width,
+    near-null modes that the residual understates (at tol 1e-4 the mean error is still
+    0.02–0.03). Measured on four 550×375 twin B-mode frames (scripts/bench_sensors.py and
+    tests/test_confidence.py): tol 1e-5 gives mean 0.0004–0.0009 / max 0.017–0.031;
+    tol 1e-6, 15–17 iterations, mean ≤ 1e-4 / max ≤ 0.006.
     Solving a downsampled image instead is not a valid shortcut (mean error 0.17–0.24,
     FACTS.md §9): the full-resolution system is solved.
 """
@@ -99,8 +100,8 @@ def confidence_map(
 
     method: "fast" (multigrid-preconditioned CG, default) or "exact" (direct sparse solve).
     tol: relative residual at which "fast" stops. The default 1e-5 keeps the error
-    against "exact" at mean ≤ 0.002 / max ≤ 0.03 on twin frames (the goal is < 0.01 /
-    < 0.05); 1e-6 gives mean ~1e-4 / max < 0.007 for ~1.5× the time (measured,
+    against "exact" at mean ≤ 0.001 / max ≤ 0.035 on twin frames (the goal is < 0.01 /
+    < 0.05); 1e-6 gives mean ~1e-4 / max < 0.007 for ~1.6× the time (measured,
     scripts/bench_sensors.py). initial: a previous map of the same shape to
     start "fast" from (consecutive frames of a sweep are similar). If "fast" has not
     converged after `MAX_ITERATIONS`, the exact solve is used and a RuntimeWarning says so.
@@ -216,15 +217,16 @@ def _solve_fast_image(a: np.ndarray, alpha: float, beta: float, gamma: float, to
     return x, iterations
 
 
-def _pcg(ws: mg.Workspace, tol: float, x0: np.ndarray | None) -> tuple[np.ndarray, int]:
-    """CG on the workspace's fine stencil, preconditioned by one V-cycle per iteration.
-    Returns x (rows × columns, a new array) and the iteration count (−1: not converged)."""
+def _pcg(ws: mg.Workspace, tol: float, x0: np.ndarray | None, k_levels: tuple = mg.K_LEVELS) -> tuple[np.ndarray, int]:
+    """Flexible CG on the workspace's fine stencil, preconditioned by one K-cycle per
+    iteration (see mg.Hierarchy.k_cycle_into). Returns x (rows × columns, a new array) and
+    the iteration count (−1: not converged)."""
     C, S, E, SE, NE, b = ws.fine()
     hierarchy = mg.Hierarchy(C, S, E, SE, NE, workspace=ws)
     r, z, p, Ap = ws.cg
     x = np.zeros_like(b) if x0 is None else np.array(x0.T, dtype=np.float64, order="C")
     mg.residual(C, S, E, SE, NE, b, x, r)
-    hierarchy.v_cycle_into(r, z)
+    hierarchy.k_cycle_into(r, z, k_levels)
     p[:] = z
     rz = _dot(r, z)
     stop = tol * tol * _dot(b, b)
@@ -237,9 +239,10 @@ def _pcg(ws: mg.Workspace, tol: float, x0: np.ndarray | None) -> tuple[np.ndarra
             return x.T, -1
         step = rz / mg.apply_operator_dot(C, S, E, SE, NE, p, Ap)
         rr = _cg_update(step, p, Ap, x, r)
-        hierarchy.v_cycle_into(r, z)
+        hierarchy.k_cycle_into(r, z, k_levels)
         rz_new = _dot(r, z)
-        _xpay(z, rz_new / rz, p)  # p = z + β p
+        # flexible (Polak–Ribière) β = z·(r_new − r_old)/rz_old, r_old − r_new = step·Ap
+        _xpay(z, -step * _dot(z, Ap) / rz, p)  # p = z + β p
         rz = rz_new
         iterations += 1
     return x.T, iterations
