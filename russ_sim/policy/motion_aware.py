@@ -66,17 +66,31 @@ def _slerp_R(Ra: np.ndarray, Rb: np.ndarray, u: float) -> np.ndarray:
 
 
 class Segment:
-    """A straight free-space move of the probe target at bounded speed."""
+    """A free-space move of the probe target at bounded speed, interpolated in cylindrical
+    coordinates about the robot's base axis: radius, azimuth and height each go straight
+    from start to end, so the path never swings in near the base, where a straight line
+    between two far-apart poses (the parked pose and the phantom) needs more elbow than
+    joint 4 has."""
 
     def __init__(self, p0, R0, p1, R1, t0):
         self.p0, self.R0, self.p1, self.R1, self.t0 = p0, R0, p1, R1, t0
+        self.c0, self.c1 = _cylindrical(p0), _cylindrical(p1)
+        self.c1[1] = self.c0[1] + (self.c1[1] - self.c0[1] + np.pi) % (2 * np.pi) - np.pi  # the short way round
+        dr, dphi, dz = self.c1 - self.c0
+        length = np.sqrt(dr ** 2 + (0.5 * (self.c0[0] + self.c1[0]) * dphi) ** 2 + dz ** 2)
         ang = np.linalg.norm(mat_to_rotvec(R0.T @ R1))
-        self.duration = max(np.linalg.norm(p1 - p0) / TRAVEL_SPEED_M_S, ang / TRAVEL_SPEED_RAD_S, 0.05)
+        self.duration = max(length / TRAVEL_SPEED_M_S, ang / TRAVEL_SPEED_RAD_S, 0.05)
 
     def at(self, t):
         u = min(max((t - self.t0) / self.duration, 0.0), 1.0)
         u = u * u * (3 - 2 * u)  # smoothstep: no velocity jump at either end
-        return self.p0 + u * (self.p1 - self.p0), _slerp_R(self.R0, self.R1, u), u >= 1.0
+        r, phi, z = self.c0 + u * (self.c1 - self.c0)
+        p = self.p1 if u >= 1.0 else np.array([r * np.cos(phi), r * np.sin(phi), z])
+        return p, _slerp_R(self.R0, self.R1, u), u >= 1.0
+
+
+def _cylindrical(p) -> np.ndarray:
+    return np.array([np.hypot(p[0], p[1]), np.arctan2(p[1], p[0]), p[2]])
 
 
 class MotionAwarePolicy:

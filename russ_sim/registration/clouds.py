@@ -108,13 +108,17 @@ def _support_plane(points: np.ndarray, config: CameraCloudConfig, max_tilt_deg: 
 
     The table is horizontal in {b}, so the support shows as a sharp peak in the histogram
     of point heights; the arm's surface spreads over ~90 mm and makes none. Of the peaks
-    within 30 mm of the lowest points, the highest is taken (the phantom's board on the
+    within 30 mm of the lowest dense layer (≥ 2 % of the points in 2 mm), the highest is taken (the phantom's board on the
     table, when both are in the box). A RANSAC plane (Open3D) fitted to the points of
     that layer gives its exact tilt; a fit tilted more than `max_tilt_deg` (too few
     support points: the arm's flank won) falls back to the horizontal plane of the layer.
     """
     z = points[:, 2]
-    lo = float(np.percentile(z, 0.5))
+    # the lowest dense layer: sparse points below it (the table's far edge, the floor
+    # seen past it, flying pixels) are not support — a percentile would land among them
+    fine = np.arange(z.min(), z.max() + 0.004, 0.002)
+    dense = np.flatnonzero(np.histogram(z, fine)[0] >= 0.02 * len(z))
+    lo = float(fine[dense[0]]) if len(dense) else float(np.percentile(z, 0.5))
     edges = np.arange(lo - 0.004, lo + 0.034, 0.002)
     counts, _ = np.histogram(z, edges)
     strong = np.flatnonzero(counts >= 0.3 * counts.max())
