@@ -242,3 +242,24 @@ def test_k_cycle_preconditioned_cg_reaches_the_exact_solution():
     x, iterations = _solve_fast(w, 120, 90, 1e-10, None)
     assert iterations > 0
     assert np.abs(x - _solve_exact(w, 120, 90)).max() < 1e-6
+
+
+@pytest.mark.parametrize("W", [10, 11])
+def test_restriction_after_a_sweep_equals_the_restricted_residual(W):
+    from russ_sim.sensors import _confidence_mg as mg
+
+    C, S, E, SE, NE, _ = _random_stencil(15, W, seed=9)
+    b = np.random.default_rng(5).normal(size=C.shape)
+    h = mg.Hierarchy(C, S, E, SE, NE)
+    cp, inv, f = h.ws.lists["cp"][0], h.ws.lists["inv"][0], h.ws.lists["f"][0]
+    pw, pe = h.ws.lists["pw"][0], h.ws.lists["pe"][0]
+    x = np.zeros_like(b)
+    y0, y1 = np.empty(C.shape[1]), np.empty(C.shape[1])
+    mg.relax_strips(C, S, E, SE, NE, cp, inv, f, b, x, False, y0, y1)
+    res = np.empty_like(b)
+    mg.residual(C, S, E, SE, NE, b, x, res)
+    full = np.empty(((W + 1) // 2, C.shape[1]))
+    mg._restrict(res, pw, pe, full)
+    cheap = np.empty_like(full)
+    mg._restrict_after_sweep(E, SE, NE, x, pw, pe, cheap)
+    assert np.allclose(cheap, full, rtol=0, atol=1e-12 * np.abs(full).max())

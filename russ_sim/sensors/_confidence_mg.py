@@ -576,6 +576,29 @@ def _restrict(res, pw, pe, out):
 
 
 @njit(cache=True)
+def _restrict_after_sweep(E, SE, NE, x, pw, pe, bc):
+    """Restricted residual after one forward strip sweep from a zero guess, without the
+    9-point residual: each strip was solved exactly with its right neighbour still at 0,
+    so the residual is 0 on every strip's first column and, on its second column c, is
+    just the coupling to the later update of column c + 1 (residual + _restrict in exact
+    arithmetic, at a sixth of the work)."""
+    m, n = x.shape
+    mc = bc.shape[0]
+    bc[:] = 0.0
+    for c in range(1, m - 1, 2):
+        J = c // 2
+        for r in range(n):
+            v = E[c, r] * x[c + 1, r]
+            if r < n - 1:
+                v += SE[c, r] * x[c + 1, r + 1]
+            if r > 0:
+                v += NE[c, r] * x[c + 1, r - 1]
+            bc[J, r] += pw[c, r] * v
+            if J + 1 < mc:
+                bc[J + 1, r] += pe[c, r] * v
+
+
+@njit(cache=True)
 def _prolong_add(ec, pw, pe, x):
     m, n = x.shape
     mc = ec.shape[0]
@@ -609,9 +632,9 @@ def _setup(Cs, Ss, Es, SEs, NEs, cps, invs, fs, pws, pes):
 
 
 @njit(cache=True)
-def _v_cycle(Cs, Ss, Es, SEs, NEs, cps, invs, fs, pws, pes, bs, xs, rs, k0, b0, x0, y0, y1):
+def _v_cycle(Cs, Ss, Es, SEs, NEs, cps, invs, fs, pws, pes, bs, xs, k0, b0, x0, y0, y1):
     """One symmetric V(1,1)-cycle from a zero guess on levels k0 … L−1: x0 ≈ A_k0⁻¹ b0;
-    the coarser levels use bs[k], xs[k] (k > k0) and every level rs[k] as scratch."""
+    the coarser levels use bs[k], xs[k] (k > k0)."""
     L = len(Cs)
     for k in range(k0, L):
         C, S, E, SE, NE = Cs[k], Ss[k], Es[k], SEs[k], NEs[k]
@@ -622,8 +645,7 @@ def _v_cycle(Cs, Ss, Es, SEs, NEs, cps, invs, fs, pws, pes, bs, xs, rs, k0, b0, 
             _relax_column(C, S, E, SE, NE, cps[k], invs[k], b, x, 0, y0)
             break
         relax_strips(C, S, E, SE, NE, cps[k], invs[k], fs[k], b, x, False, y0, y1)
-        residual(C, S, E, SE, NE, b, x, rs[k])
-        _restrict(rs[k], pws[k], pes[k], bs[k + 1])
+        _restrict_after_sweep(E, SE, NE, x, pws[k], pes[k], bs[k + 1])
     for k in range(L - 2, k0 - 1, -1):
         C, S, E, SE, NE = Cs[k], Ss[k], Es[k], SEs[k], NEs[k]
         b = b0 if k == k0 else bs[k]
@@ -633,12 +655,11 @@ def _v_cycle(Cs, Ss, Es, SEs, NEs, cps, invs, fs, pws, pes, bs, xs, rs, k0, b0, 
 
 
 @njit(cache=True)
-def _down(C, S, E, SE, NE, cp, inv, f, pw, pe, b, x, res, bc, y0, y1):
+def _down(C, S, E, SE, NE, cp, inv, f, pw, pe, b, x, bc, y0, y1):
     """Pre-smoothing from a zero guess, then the restricted residual into bc."""
     x[:] = 0.0
     relax_strips(C, S, E, SE, NE, cp, inv, f, b, x, False, y0, y1)
-    residual(C, S, E, SE, NE, b, x, res)
-    _restrict(res, pw, pe, bc)
+    _restrict_after_sweep(E, SE, NE, x, pw, pe, bc)
 
 
 @njit(cache=True)
@@ -699,9 +720,9 @@ class Workspace:
         sizes = [m]
         while sizes[-1] > 1:
             sizes.append((sizes[-1] + 1) // 2)
-        lists = {k: List() for k in ("C", "S", "E", "SE", "NE", "cp", "inv", "f", "pw", "pe", "b", "x", "r")}
+        lists = {k: List() for k in ("C", "S", "E", "SE", "NE", "cp", "inv", "f", "pw", "pe", "b", "x")}
         for mk in sizes:
-            for k in ("C", "S", "E", "SE", "NE", "pw", "pe", "b", "x", "r"):
+            for k in ("C", "S", "E", "SE", "NE", "pw", "pe", "b", "x"):
                 lists[k].append(np.zeros((mk, n)))
             lists["cp"].append(np.zeros(n))
             lists["inv"].append(np.zeros(n))
@@ -740,7 +761,7 @@ class Hierarchy:
         approximation of A⁻¹ b. x, b: C-contiguous (m, n) float64; b is not changed."""
         L = self.ws.lists
         _v_cycle(L["C"], L["S"], L["E"], L["SE"], L["NE"], L["cp"], L["inv"], L["f"], L["pw"], L["pe"],
-                 L["b"], L["x"], L["r"], 0, b, x, self.ws.y0, self.ws.y1)
+                 L["b"], L["x"], 0, b, x, self.ws.y0, self.ws.y1)
 
     def v_cycle(self, b: np.ndarray) -> np.ndarray:
         x = np.empty_like(b)
@@ -759,12 +780,12 @@ class Hierarchy:
         L, ws = self.ws.lists, self.ws
         if not any(j > k for j in k_levels):
             _v_cycle(L["C"], L["S"], L["E"], L["SE"], L["NE"], L["cp"], L["inv"], L["f"], L["pw"], L["pe"],
-                     L["b"], L["x"], L["r"], k, b, x, ws.y0, ws.y1)
+                     L["b"], L["x"], k, b, x, ws.y0, ws.y1)
             return
         lv = (L["C"][k], L["S"][k], L["E"][k], L["SE"][k], L["NE"][k], L["cp"][k], L["inv"][k], L["f"][k],
               L["pw"][k], L["pe"][k])
         bc, xc = L["b"][k + 1], L["x"][k + 1]
-        _down(*lv, b, x, L["r"][k], bc, ws.y0, ws.y1)
+        _down(*lv, b, x, bc, ws.y0, ws.y1)
         if k + 1 in k_levels:  # two flexible CG steps on level k + 1
             c, v, d, w, rt = ws.kscratch[k + 1]
             stencil = (L["C"][k + 1], L["S"][k + 1], L["E"][k + 1], L["SE"][k + 1], L["NE"][k + 1])
