@@ -193,7 +193,7 @@ def image_stencil(image, alpha, beta, gamma, eps, C, S, E, SE, NE, b, e):
     _assemble(e[:4], eps, C, S, E, SE, NE, b)
 
 
-@njit(cache=True)
+@njit(cache=True, error_model="numpy")  # no zero-division checks in the loop
 def line_factor(C, S, c, cp, inv):
     """Thomas factors of column c's tridiagonal chain (diag C, off-diagonal −S) into cp, inv."""
     n = C.shape[1]
@@ -204,7 +204,7 @@ def line_factor(C, S, c, cp, inv):
         cp[r] = -S[c, r] * inv[r]
 
 
-@njit(cache=True)
+@njit(cache=True, error_model="numpy")  # no zero-division checks in the loop
 def strip_factor_into(C, S, E, SE, NE, f):
     """Block-Thomas factors of the two-column strips (c, c+1), c = 0, 2, 4, …, as
     f[c // 2, r, 0:7] (one contiguous record per block row).
@@ -259,8 +259,9 @@ def strip_factor(C, S, E, SE, NE):
 
 
 @njit(cache=True)
-def _relax_strip(C, S, E, SE, NE, f, b, x, c, y0, y1):
-    """Exact joint solve of columns c and c+1 (c even) with columns c−1 and c+2 held."""
+def _relax_strip(C, S, E, SE, NE, f, b, x, c, y0, y1, fresh=False):
+    """Exact joint solve of columns c and c+1 (c even) with columns c−1 and c+2 held
+    (fresh: column c+2 is taken as 0 and not read)."""
     m, n = C.shape
     j = c // 2
     for r in range(n):
@@ -272,7 +273,7 @@ def _relax_strip(C, S, E, SE, NE, f, b, x, c, y0, y1):
             if r < n - 1:
                 s0 += NE[c - 1, r + 1] * x[c - 1, r + 1]
         s1 = b[c + 1, r]
-        if c + 2 < m:
+        if c + 2 < m and not fresh:
             s1 += E[c + 1, r] * x[c + 2, r]
             if r < n - 1:
                 s1 += SE[c + 1, r] * x[c + 2, r + 1]
@@ -321,17 +322,18 @@ def _relax_column(C, S, E, SE, NE, cp, inv, b, x, c, y):
 
 
 @njit(cache=True)
-def relax_strips(C, S, E, SE, NE, cp, inv, f, b, x, reverse, y0, y1):
+def relax_strips(C, S, E, SE, NE, cp, inv, f, b, x, reverse, y0, y1, fresh=False):
     """Block Gauss–Seidel over the strips (0, 1), (2, 3), …; with an odd column count the
     last column is solved alone (cp, inv: its chain factors). `reverse` runs the blocks
-    backwards (the adjoint sweep, for a symmetric V-cycle)."""
+    backwards (the adjoint sweep, for a symmetric V-cycle). fresh (forward only): sweep
+    from a zero guess without reading x first (x need not be initialised)."""
     m = C.shape[0]
     nb = (m + 1) // 2
     for k in range(nb):
         j = nb - 1 - k if reverse else k
         c = 2 * j
         if c + 1 < m:
-            _relax_strip(C, S, E, SE, NE, f, b, x, c, y0, y1)
+            _relax_strip(C, S, E, SE, NE, f, b, x, c, y0, y1, fresh)
         else:
             _relax_column(C, S, E, SE, NE, cp, inv, b, x, c, y0)
 
@@ -384,7 +386,7 @@ def residual(C, S, E, SE, NE, b, x, out):
             out[c, r] = b[c, r] - out[c, r]
 
 
-@njit(cache=True)
+@njit(cache=True, error_model="numpy")  # no zero-division checks in the loop
 def interpolation_weights_into(C, S, E, SE, NE, pw, pe):
     """Odd column i takes pw·(column i−1) + pe·(column i+1), row by row; even columns are
     coarse points (pw = 1, pe = 0), so (pw, pe) are also the two parent weights of a node.
@@ -640,11 +642,10 @@ def _v_cycle(Cs, Ss, Es, SEs, NEs, cps, invs, fs, pws, pes, bs, xs, k0, b0, x0, 
         C, S, E, SE, NE = Cs[k], Ss[k], Es[k], SEs[k], NEs[k]
         b = b0 if k == k0 else bs[k]
         x = x0 if k == k0 else xs[k]
-        x[:] = 0.0
         if k == L - 1:  # one column: the chain solve is exact
             _relax_column(C, S, E, SE, NE, cps[k], invs[k], b, x, 0, y0)
             break
-        relax_strips(C, S, E, SE, NE, cps[k], invs[k], fs[k], b, x, False, y0, y1)
+        relax_strips(C, S, E, SE, NE, cps[k], invs[k], fs[k], b, x, False, y0, y1, True)
         _restrict_after_sweep(E, SE, NE, x, pws[k], pes[k], bs[k + 1])
     for k in range(L - 2, k0 - 1, -1):
         C, S, E, SE, NE = Cs[k], Ss[k], Es[k], SEs[k], NEs[k]
@@ -657,8 +658,7 @@ def _v_cycle(Cs, Ss, Es, SEs, NEs, cps, invs, fs, pws, pes, bs, xs, k0, b0, x0, 
 @njit(cache=True)
 def _down(C, S, E, SE, NE, cp, inv, f, pw, pe, b, x, bc, y0, y1):
     """Pre-smoothing from a zero guess, then the restricted residual into bc."""
-    x[:] = 0.0
-    relax_strips(C, S, E, SE, NE, cp, inv, f, b, x, False, y0, y1)
+    relax_strips(C, S, E, SE, NE, cp, inv, f, b, x, False, y0, y1, True)
     _restrict_after_sweep(E, SE, NE, x, pw, pe, bc)
 
 

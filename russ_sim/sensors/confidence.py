@@ -240,9 +240,9 @@ def _pcg(ws: mg.Workspace, tol: float, x0: np.ndarray | None, k_levels: tuple = 
         step = rz / mg.apply_operator_dot(C, S, E, SE, NE, p, Ap)
         rr = _cg_update(step, p, Ap, x, r)
         hierarchy.k_cycle_into(r, z, k_levels)
-        rz_new = _dot(r, z)
+        rz_new, z_ap = _dot2(z, r, Ap)
         # flexible (Polak–Ribière) β = z·(r_new − r_old)/rz_old, r_old − r_new = step·Ap
-        _xpay(z, -step * _dot(z, Ap) / rz, p)  # p = z + β p
+        _xpay(z, -step * z_ap / rz, p)  # p = z + β p
         rz = rz_new
         iterations += 1
     return x.T, iterations
@@ -255,6 +255,18 @@ def _dot(a, b):
         for j in range(a.shape[1]):
             s += a[i, j] * b[i, j]
     return s
+
+
+@njit(cache=True)
+def _dot2(z, a, b):
+    """(z·a, z·b) in one pass."""
+    s = 0.0
+    t = 0.0
+    for i in range(z.shape[0]):
+        for j in range(z.shape[1]):
+            s += z[i, j] * a[i, j]
+            t += z[i, j] * b[i, j]
+    return s, t
 
 
 @njit(cache=True)
