@@ -239,9 +239,13 @@ def test_k_cycle_preconditioned_cg_reaches_the_exact_solution():
 
     img = speckle_image((120, 90), seed=5, shadow_cols=20, lumen=((60, 45), 12))
     w = edge_weights(img)
-    x, iterations = _solve_fast(w, 120, 90, 1e-10, None)
+    exact = _solve_exact(w, 120, 90)
+    x, iterations = _solve_fast(w, 120, 90, 1e-10, None)  # V(1,1) cycles below 1e-6
     assert iterations > 0
-    assert np.abs(x - _solve_exact(w, 120, 90)).max() < 1e-6
+    assert np.abs(x - exact).max() < 1e-6
+    x, iterations = _solve_fast(w, 120, 90, 1e-6, None)  # V(0,1) cycles, as the default
+    assert 0 < iterations < 40
+    assert np.abs(x - exact).max() < 1e-3
 
 
 @pytest.mark.parametrize("W", [10, 11])

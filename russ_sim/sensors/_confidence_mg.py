@@ -19,21 +19,17 @@ below (Dendy's black-box idea, coarsened in x only) is O(N) in setup and cycle.
   * the V-cycle is symmetric (forward strips before, backward after), so it
     preconditions conjugate gradients;
   * the K-cycle used by the fast path (Hierarchy.k_cycle_into) replaces the coarse solve
-    on level 2 by two flexible CG steps preconditioned by the V-cycle from level 2: the
+    on level 2 by two flexible CG steps preconditioned by the cycle from level 2: the
     coarse levels lose accuracy at every semicoarsening (measured on twin frames, CG
     iterations to the error goal with an exact solve at level 1, 2, 3, 4: 7, 8, 10, 13;
-    the V-cycle 14), which the inner steps largely recover. Iterations at 1e-5: 9–10
-    (V-cycle 16–17) for 1.25× the cost per cycle; with K on levels 1 or 2+3 instead the
-    total time was no better (flexible CG outside, as the K-cycle is nonlinear).
-
-Per frame the cost is setup plus iterations. Setup: the edge weights are computed and the
-fine stencil assembled in compiled passes (numpy's vectorised exp in between), and every
-level's arrays live in a Workspace kept per image shape (fresh multi-MB arrays cost page
-faults on every frame); the whole V-cycle is one compiled call over typed lists of levels.
-
-Arrays are stored column-major as [column, row] so each vertical chain is contiguous.
-A level's stencil (symmetric, 9-point) is five arrays: C (diagonal) and the positive
-couplings S (r, r+1), E (c, c+1), SE (r, c)–(r+1, c+1), NE (r, c)–(r−1, c+1).
+    the V-cycle 14), which the inner steps largely recover. Its cycles are V(0,1): no
+    pre-smoothing, one backward sweep after the correction. Measured on four twin frames
+    at equal error vs the exact map: V(1,1) K-cycle 10 iterations at tol 1e-5 (mean
+    ≤ 0.0009 / max ≤ 0.031), V(0,1) 9 at 5e-6 (≤ 0.0034 / 0.033) for 2/3 of the cost per
+    cycle, same-run 116–126 vs 183–207 ms. K on levels 1 or 2+3 instead was no faster.
+    Flexible CG outside, as this cycle is neither symmetric nor linear. Its asymptotic
+    rate is worse (a 120×90 speckle image: 18 iterations to 1e-6, 114 to 1e-8), so below
+    a tolerance of 1e-6 the fast path uses V(1,1) cycles (symmetric smoothing) instead.
 """
 
 from __future__ import annotations
@@ -634,9 +630,10 @@ def _setup(Cs, Ss, Es, SEs, NEs, cps, invs, fs, pws, pes):
 
 
 @njit(cache=True)
-def _v_cycle(Cs, Ss, Es, SEs, NEs, cps, invs, fs, pws, pes, bs, xs, k0, b0, x0, y0, y1):
-    """One symmetric V(1,1)-cycle from a zero guess on levels k0 … L−1: x0 ≈ A_k0⁻¹ b0;
-    the coarser levels use bs[k], xs[k] (k > k0)."""
+def _v_cycle(Cs, Ss, Es, SEs, NEs, cps, invs, fs, pws, pes, bs, xs, k0, b0, x0, y0, y1, pre):
+    """One V-cycle from a zero guess on levels k0 … L−1: x0 ≈ A_k0⁻¹ b0; the coarser
+    levels use bs[k], xs[k] (k > k0). pre: symmetric V(1,1) (forward sweep before the
+    coarse correction, backward after); otherwise V(0,1), the backward sweep only."""
     L = len(Cs)
     for k in range(k0, L):
         C, S, E, SE, NE = Cs[k], Ss[k], Es[k], SEs[k], NEs[k]
@@ -645,19 +642,22 @@ def _v_cycle(Cs, Ss, Es, SEs, NEs, cps, invs, fs, pws, pes, bs, xs, k0, b0, x0, 
         if k == L - 1:  # one column: the chain solve is exact
             _relax_column(C, S, E, SE, NE, cps[k], invs[k], b, x, 0, y0)
             break
-        relax_strips(C, S, E, SE, NE, cps[k], invs[k], fs[k], b, x, False, y0, y1, True)
-        _restrict_after_sweep(E, SE, NE, x, pws[k], pes[k], bs[k + 1])
+        _down(C, S, E, SE, NE, cps[k], invs[k], fs[k], pws[k], pes[k], b, x, bs[k + 1], y0, y1, pre)
     for k in range(L - 2, k0 - 1, -1):
         C, S, E, SE, NE = Cs[k], Ss[k], Es[k], SEs[k], NEs[k]
         b = b0 if k == k0 else bs[k]
         x = x0 if k == k0 else xs[k]
-        _prolong_add(xs[k + 1], pws[k], pes[k], x)
-        relax_strips(C, S, E, SE, NE, cps[k], invs[k], fs[k], b, x, True, y0, y1)
+        _up(C, S, E, SE, NE, cps[k], invs[k], fs[k], pws[k], pes[k], b, x, xs[k + 1], y0, y1)
 
 
 @njit(cache=True)
-def _down(C, S, E, SE, NE, cp, inv, f, pw, pe, b, x, bc, y0, y1):
-    """Pre-smoothing from a zero guess, then the restricted residual into bc."""
+def _down(C, S, E, SE, NE, cp, inv, f, pw, pe, b, x, bc, y0, y1, pre):
+    """From a zero guess: the pre-smoothing sweep (if pre), then the restricted residual
+    into bc."""
+    if not pre:
+        x[:] = 0.0
+        _restrict(b, pw, pe, bc)
+        return
     relax_strips(C, S, E, SE, NE, cp, inv, f, b, x, False, y0, y1, True)
     _restrict_after_sweep(E, SE, NE, x, pw, pe, bc)
 
@@ -761,38 +761,47 @@ class Hierarchy:
         approximation of A⁻¹ b. x, b: C-contiguous (m, n) float64; b is not changed."""
         L = self.ws.lists
         _v_cycle(L["C"], L["S"], L["E"], L["SE"], L["NE"], L["cp"], L["inv"], L["f"], L["pw"], L["pe"],
-                 L["b"], L["x"], 0, b, x, self.ws.y0, self.ws.y1)
+                 L["b"], L["x"], 0, b, x, self.ws.y0, self.ws.y1, True)
+
+    def smooth(self, b: np.ndarray, x: np.ndarray, reverse: bool = False) -> None:
+        """One block Gauss–Seidel strip sweep on the finest level, in place."""
+        L, ws = self.ws.lists, self.ws
+        relax_strips(L["C"][0], L["S"][0], L["E"][0], L["SE"][0], L["NE"][0], L["cp"][0], L["inv"][0], L["f"][0],
+                     b, x, reverse, ws.y0, ws.y1)
 
     def v_cycle(self, b: np.ndarray) -> np.ndarray:
         x = np.empty_like(b)
         self.v_cycle_into(np.ascontiguousarray(b, dtype=np.float64), x)
         return x
 
-    def k_cycle_into(self, b: np.ndarray, x: np.ndarray, k_levels: tuple = K_LEVELS) -> None:
-        """x ≈ A⁻¹ b by a K-cycle: as the V-cycle, but on the levels k_levels (≥ 1) the
-        problem is solved by two flexible-CG steps preconditioned by the cycle from that
-        level down (Notay & Vassilevski, Numer. Linear Algebra Appl. 15, 2008). Nonlinear
-        in b: use it inside flexible CG."""
+    def k_cycle_into(self, b: np.ndarray, x: np.ndarray, k_levels: tuple = K_LEVELS, pre: bool = False) -> None:
+        """x ≈ A⁻¹ b by a K-cycle of V(0,1) cycles: on every level only the backward strip
+        sweep after the coarse correction (no pre-smoothing), and on the levels k_levels
+        (≥ 1) the problem is solved by two flexible-CG steps preconditioned by the cycle
+        from that level down (Notay & Vassilevski, Numer. Linear Algebra Appl. 15, 2008).
+        Neither symmetric nor linear in b: use it inside flexible CG. pre: V(1,1) cycles
+        instead (symmetric smoothing; slower to the map's accuracy but with a better
+        asymptotic rate, for tight tolerances)."""
         nl = len(self.levels)
-        self._cycle(0, b, x, tuple(k for k in k_levels if 1 <= k <= nl - 2))
+        self._cycle(0, b, x, tuple(k for k in k_levels if 1 <= k <= nl - 2), pre)
 
-    def _cycle(self, k, b, x, k_levels):
+    def _cycle(self, k, b, x, k_levels, pre):
         L, ws = self.ws.lists, self.ws
         if not any(j > k for j in k_levels):
             _v_cycle(L["C"], L["S"], L["E"], L["SE"], L["NE"], L["cp"], L["inv"], L["f"], L["pw"], L["pe"],
-                     L["b"], L["x"], k, b, x, ws.y0, ws.y1)
+                     L["b"], L["x"], k, b, x, ws.y0, ws.y1, pre)
             return
         lv = (L["C"][k], L["S"][k], L["E"][k], L["SE"][k], L["NE"][k], L["cp"][k], L["inv"][k], L["f"][k],
               L["pw"][k], L["pe"][k])
         bc, xc = L["b"][k + 1], L["x"][k + 1]
-        _down(*lv, b, x, bc, ws.y0, ws.y1)
+        _down(*lv, b, x, bc, ws.y0, ws.y1, pre)
         if k + 1 in k_levels:  # two flexible CG steps on level k + 1
             c, v, d, w, rt = ws.kscratch[k + 1]
             stencil = (L["C"][k + 1], L["S"][k + 1], L["E"][k + 1], L["SE"][k + 1], L["NE"][k + 1])
-            self._cycle(k + 1, bc, c, k_levels)
+            self._cycle(k + 1, bc, c, k_levels, pre)
             rho1, a1 = _k_combine(*stencil, bc, c, v, rt)
-            self._cycle(k + 1, rt, d, k_levels)
+            self._cycle(k + 1, rt, d, k_levels, pre)
             _k_finish(*stencil, c, v, d, w, rt, rho1, a1, xc)
         else:
-            self._cycle(k + 1, bc, xc, k_levels)
+            self._cycle(k + 1, bc, xc, k_levels, pre)
         _up(*lv, b, x, xc, ws.y0, ws.y1)

@@ -15,16 +15,18 @@ Defaults α = 2, β = 90, γ = 0.05.
 Two solvers of the SAME linear system:
   * "exact": SuperLU direct sparse solve at full resolution (the reference, ~1–3 s);
   * "fast": flexible conjugate gradients preconditioned by a semicoarsening multigrid
-    K-cycle (column-strip smoother, Schaffer interpolation, Galerkin coarse operators, two
-    inner CG steps on level 2; see _confidence_mg), compiled with numba, stopped at a
-    relative residual of `tol` (default 1e-5: 9–10 iterations on twin frames; the plain
-    V-cycle needed 16–17). The stopping rule was chosen on the error against "exact", not
-    on the residual: speckle leaves small pixel islands tied to the rest by ε-weight edges,
-    and the coarse levels under-resolve a smooth depth-band mode across the whole width,
-    near-null modes that the residual understates (at tol 1e-4 the mean error is still
-    0.02–0.03). Measured on four 550×375 twin B-mode frames (scripts/bench_sensors.py and
-    tests/test_confidence.py): tol 1e-5 gives mean 0.0004–0.0009 / max 0.017–0.031;
-    tol 1e-6, 15–17 iterations, mean ≤ 1e-4 / max ≤ 0.006.
+    K-cycle (column-strip smoother, Schaffer interpolation, Galerkin coarse operators;
+    V(0,1) cycles, i.e. one backward strip sweep after each coarse correction and none
+    before, with two inner CG steps on level 2; see _confidence_mg), compiled with numba,
+    stopped at a relative residual of `tol` (default 4e-6: 10 iterations on twin frames).
+    The stopping rule was chosen on the error against "exact", not on the residual:
+    speckle leaves small pixel islands tied to the rest by ε-weight edges, and the coarse
+    levels under-resolve a smooth depth-band mode across the whole width, near-null modes
+    that the residual understates (and by how much depends on the cycle: without
+    pre-smoothing the residual falls faster than the error). Measured on four 550×375
+    twin B-mode frames (scripts/bench_sensors.py and tests/test_confidence.py): tol 4e-6
+    gives mean 0.0013–0.0023 / max 0.020–0.026; 5e-6, 9 iterations, mean ≤ 0.0034 /
+    max ≤ 0.033; 3e-6, 11–12 iterations, mean ≤ 0.0016 / max ≤ 0.022.
     Solving a downsampled image instead is not a valid shortcut (mean error 0.17–0.24,
     FACTS.md §9): the full-resolution system is solved.
 """
@@ -44,7 +46,8 @@ from . import _confidence_mg as mg
 
 EPSILON = 1e-5  # added to every weight (reference code: 10e-6)
 MAX_ITERATIONS = 200
-TOL = 1e-5  # default stopping residual of "fast", chosen on the error vs "exact" (see above)
+TOL = 4e-6  # default stopping residual of "fast", chosen on the error vs "exact" (see above)
+SYMMETRIC_BELOW = 1e-6  # tighter tolerances: V(1,1) cycles (better asymptotic rate, see _confidence_mg)
 METHODS = ("fast", "exact")
 
 
@@ -99,10 +102,9 @@ def confidence_map(
     """Confidence in [0, 1] per pixel, same shape as `image` (rows = depth).
 
     method: "fast" (multigrid-preconditioned CG, default) or "exact" (direct sparse solve).
-    tol: relative residual at which "fast" stops. The default 1e-5 keeps the error
-    against "exact" at mean ≤ 0.001 / max ≤ 0.035 on twin frames (the goal is < 0.01 /
-    < 0.05); 1e-6 gives mean ~1e-4 / max < 0.007 for ~1.6× the time (measured,
-    scripts/bench_sensors.py). initial: a previous map of the same shape to
+    tol: relative residual at which "fast" stops. The default 4e-6 keeps the error
+    against "exact" at mean ≤ 0.0025 / max ≤ 0.03 on twin frames (the goal is < 0.01 /
+    < 0.05); smaller values trade time for accuracy (measured, scripts/bench_sensors.py). initial: a previous map of the same shape to
     start "fast" from (consecutive frames of a sweep are similar). If "fast" has not
     converged after `MAX_ITERATIONS`, the exact solve is used and a RuntimeWarning says so.
     """
@@ -225,8 +227,11 @@ def _pcg(ws: mg.Workspace, tol: float, x0: np.ndarray | None, k_levels: tuple = 
     hierarchy = mg.Hierarchy(C, S, E, SE, NE, workspace=ws)
     r, z, p, Ap = ws.cg
     x = np.zeros_like(b) if x0 is None else np.array(x0.T, dtype=np.float64, order="C")
+    if x0 is not None:  # the cycle has no pre-smoothing: take the start's rough error off first
+        hierarchy.smooth(b, x)
     mg.residual(C, S, E, SE, NE, b, x, r)
-    hierarchy.k_cycle_into(r, z, k_levels)
+    pre = tol < SYMMETRIC_BELOW
+    hierarchy.k_cycle_into(r, z, k_levels, pre)
     p[:] = z
     rz = _dot(r, z)
     stop = tol * tol * _dot(b, b)
@@ -239,7 +244,7 @@ def _pcg(ws: mg.Workspace, tol: float, x0: np.ndarray | None, k_levels: tuple = 
             return x.T, -1
         step = rz / mg.apply_operator_dot(C, S, E, SE, NE, p, Ap)
         rr = _cg_update(step, p, Ap, x, r)
-        hierarchy.k_cycle_into(r, z, k_levels)
+        hierarchy.k_cycle_into(r, z, k_levels, pre)
         rz_new, z_ap = _dot2(z, r, Ap)
         # flexible (Polak–Ribière) β = z·(r_new − r_old)/rz_old, r_old − r_new = step·Ap
         _xpay(z, -step * z_ap / rz, p)  # p = z + β p
