@@ -267,3 +267,25 @@ def test_restriction_after_a_sweep_equals_the_restricted_residual(W):
     cheap = np.empty_like(full)
     mg._restrict_after_sweep(E, SE, NE, x, pw, pe, cheap)
     assert np.allclose(cheap, full, rtol=0, atol=1e-12 * np.abs(full).max())
+
+
+@pytest.mark.parametrize("W, add", [(10, True), (11, True), (10, False), (11, False)])
+def test_backward_sweep_with_just_in_time_prolongation(W, add):
+    # relax_strips_corrected must equal the plain sequence: x (+)= P xc, backward sweep.
+    from russ_sim.sensors import _confidence_mg as mg
+
+    C, S, E, SE, NE, _ = _random_stencil(15, W, seed=11)
+    rng = np.random.default_rng(6)
+    b = rng.normal(size=C.shape)
+    h = mg.Hierarchy(C, S, E, SE, NE)
+    L = h.ws.lists
+    cp, inv, f, pw, pe = L["cp"][0], L["inv"][0], L["f"][0], L["pw"][0], L["pe"][0]
+    xc = rng.normal(size=((W + 1) // 2, C.shape[1]))
+    x0 = rng.normal(size=C.shape) if add else np.zeros(C.shape)
+    y0, y1 = np.empty(C.shape[1]), np.empty(C.shape[1])
+    ref = x0.copy()
+    mg._prolong_add(xc, pw, pe, ref)
+    mg.relax_strips(C, S, E, SE, NE, cp, inv, f, b, ref, True, y0, y1)
+    x = x0.copy() if add else np.full(C.shape, np.nan)  # without add, x need not be set
+    mg.relax_strips_corrected(C, S, E, SE, NE, cp, inv, f, b, x, xc, pw, pe, add, y0, y1)
+    assert np.allclose(x, ref, rtol=1e-12, atol=1e-12)

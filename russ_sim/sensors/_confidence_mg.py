@@ -335,9 +335,36 @@ def relax_strips(C, S, E, SE, NE, cp, inv, f, b, x, reverse, y0, y1, fresh=False
 
 
 @njit(cache=True)
-def apply_operator(C, S, E, SE, NE, x, out):
-    """out = A x for the 9-point stencil."""
+def relax_strips_corrected(C, S, E, SE, NE, cp, inv, f, b, x, xc, pw, pe, add, y0, y1):
+    """The backward strip sweep after the coarse correction x (+)= P xc, without the
+    prolongation pass: a block's exact solve never reads its own old values, and its right
+    neighbour is already relaxed, so the only corrected values ever read are those of the
+    left neighbour column (odd), formed just before the block needs them. add: x holds a
+    pre-smoothed iterate (x += P xc); otherwise x was 0 (x = P xc) and need not be set."""
     m, n = C.shape
+    mc = xc.shape[0]
+    nb = (m + 1) // 2
+    for k in range(nb):
+        j = nb - 1 - k
+        c = 2 * j
+        if c > 0:
+            o = c - 1  # odd: parents J = j − 1 and j
+            for r in range(n):
+                v = pw[o, r] * xc[j - 1, r]
+                if j < mc:
+                    v += pe[o, r] * xc[j, r]
+                x[o, r] = x[o, r] + v if add else v
+        if c + 1 < m:
+            _relax_strip(C, S, E, SE, NE, f, b, x, c, y0, y1)
+        else:
+            _relax_column(C, S, E, SE, NE, cp, inv, b, x, c, y0)
+
+
+@njit(cache=True)
+def _apply(C, S, E, SE, NE, x, out, want_dot):
+    """out = A x for the 9-point stencil; returns x·out if want_dot (same pass)."""
+    m, n = C.shape
+    dot = 0.0
     for c in range(m):
         for r in range(n):
             s = C[c, r] * x[c, r]
@@ -358,18 +385,21 @@ def apply_operator(C, S, E, SE, NE, x, out):
                 if r > 0:
                     s -= NE[c, r] * x[c + 1, r - 1]
             out[c, r] = s
+            if want_dot:
+                dot += x[c, r] * s
+    return dot
+
+
+@njit(cache=True)
+def apply_operator(C, S, E, SE, NE, x, out):
+    """out = A x for the 9-point stencil."""
+    _apply(C, S, E, SE, NE, x, out, False)
 
 
 @njit(cache=True)
 def apply_operator_dot(C, S, E, SE, NE, x, out):
     """out = A x and returns x·out (one pass, for conjugate gradients)."""
-    apply_operator(C, S, E, SE, NE, x, out)
-    m, n = C.shape
-    s = 0.0
-    for c in range(m):
-        for r in range(n):
-            s += x[c, r] * out[c, r]
-    return s
+    return _apply(C, S, E, SE, NE, x, out, True)
 
 
 @njit(cache=True)
@@ -647,15 +677,14 @@ def _v_cycle(Cs, Ss, Es, SEs, NEs, cps, invs, fs, pws, pes, bs, xs, k0, b0, x0, 
         C, S, E, SE, NE = Cs[k], Ss[k], Es[k], SEs[k], NEs[k]
         b = b0 if k == k0 else bs[k]
         x = x0 if k == k0 else xs[k]
-        _up(C, S, E, SE, NE, cps[k], invs[k], fs[k], pws[k], pes[k], b, x, xs[k + 1], y0, y1)
+        _up(C, S, E, SE, NE, cps[k], invs[k], fs[k], pws[k], pes[k], b, x, xs[k + 1], y0, y1, pre)
 
 
 @njit(cache=True)
 def _down(C, S, E, SE, NE, cp, inv, f, pw, pe, b, x, bc, y0, y1, pre):
     """From a zero guess: the pre-smoothing sweep (if pre), then the restricted residual
     into bc."""
-    if not pre:
-        x[:] = 0.0
+    if not pre:  # x = 0: nothing to sweep; relax_strips_corrected never reads x unset
         _restrict(b, pw, pe, bc)
         return
     relax_strips(C, S, E, SE, NE, cp, inv, f, b, x, False, y0, y1, True)
@@ -663,10 +692,9 @@ def _down(C, S, E, SE, NE, cp, inv, f, pw, pe, b, x, bc, y0, y1, pre):
 
 
 @njit(cache=True)
-def _up(C, S, E, SE, NE, cp, inv, f, pw, pe, b, x, xc, y0, y1):
+def _up(C, S, E, SE, NE, cp, inv, f, pw, pe, b, x, xc, y0, y1, pre):
     """The prolonged coarse correction, then the adjoint (backward) smoothing sweep."""
-    _prolong_add(xc, pw, pe, x)
-    relax_strips(C, S, E, SE, NE, cp, inv, f, b, x, True, y0, y1)
+    relax_strips_corrected(C, S, E, SE, NE, cp, inv, f, b, x, xc, pw, pe, pre, y0, y1)
 
 
 @njit(cache=True)
@@ -804,4 +832,4 @@ class Hierarchy:
             _k_finish(*stencil, c, v, d, w, rt, rho1, a1, xc)
         else:
             self._cycle(k + 1, bc, xc, k_levels, pre)
-        _up(*lv, b, x, xc, ws.y0, ws.y1)
+        _up(*lv, b, x, xc, ws.y0, ws.y1, pre)
