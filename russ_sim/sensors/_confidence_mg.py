@@ -758,9 +758,14 @@ class Workspace:
         self.lists = lists
         self.y0, self.y1 = np.empty(n), np.empty(n)
         self.scratch = np.empty((5, m, n + 2))  # edge weights and the weighted image (image_stencil)
-        self.kscratch = [tuple(np.empty((mk, n)) for _ in range(5)) for mk in sizes]
+        self._kscratch = {}  # level: the K-cycle's five vectors there (allocated on first use)
         self.rhs = np.empty((m, n))
         self.cg = tuple(np.empty((m, n)) for _ in range(4))  # r, z, p, Ap of conjugate gradients
+
+    def kscratch(self, k: int) -> tuple:
+        if k not in self._kscratch:
+            self._kscratch[k] = tuple(np.empty(self.lists["C"][k].shape) for _ in range(5))
+        return self._kscratch[k]
 
     def fine(self):
         """The finest level's stencil arrays (C, S, E, SE, NE) and the right-hand side."""
@@ -824,7 +829,7 @@ class Hierarchy:
         bc, xc = L["b"][k + 1], L["x"][k + 1]
         _down(*lv, b, x, bc, ws.y0, ws.y1, pre)
         if k + 1 in k_levels:  # two flexible CG steps on level k + 1
-            c, v, d, w, rt = ws.kscratch[k + 1]
+            c, v, d, w, rt = ws.kscratch(k + 1)
             stencil = (L["C"][k + 1], L["S"][k + 1], L["E"][k + 1], L["SE"][k + 1], L["NE"][k + 1])
             self._cycle(k + 1, bc, c, k_levels, pre)
             rho1, a1 = _k_combine(*stencil, bc, c, v, rt)
