@@ -80,11 +80,19 @@ def main() -> int:
     from russ_sim.sensors.confidence import TOL, _solve_fast, edge_weights
 
     twin = probe.render(data).image  # the pressed frame above: speckle, lumen, bone-free
+    # three more twin frames: the probe pressed at other points along and across the arm
+    loop = ControlLoop(model, data)
+    more_twins = []
+    for x_arm, dy in ((-0.08, 0.004), (-0.16, -0.006), (-0.10, 0.012)):
+        c = ph.artery_centerline(np.array([x_arm]))[0]
+        approach(loop, skin_point(ph, R, p, x_arm, c[1] + dy), probe_down_quat(R), 5.0)
+        more_twins.append((f"twin at x={x_arm:+.2f} m, dy={dy * 1e3:+.0f} mm", probe.render(data).image))
     img0 = speckle_image(seed=0, shadow_cols=60, lumen=((250, 190), 40))
     img1 = speckle_image(seed=1, shadow_cols=60, lumen=((252, 190), 40))
     reps = max(3, args.frames // 10)
     conf = {}
-    for name, img, prev in (("twin", twin, None), ("shadow", img1, img0)):
+    frames = [("twin", twin, None)] + [(f"twin{i + 2}", img, None) for i, (_, img) in enumerate(more_twins)]
+    for name, img, prev in frames + [("shadow", img1, img0)]:
         exact = confidence_map(img, method="exact")
         entry = {"exact_ms": _median_ms(lambda img=img: confidence_map(img, method="exact"), reps),
                  "fast_ms": _median_ms(lambda img=img: confidence_map(img, method="fast"), reps),
@@ -105,7 +113,8 @@ def main() -> int:
     print(f"    of which the one-pass RGB + depth render: {res['rgbd_render_only_ms'][0]:.1f} ms")
     print(f"  ground-truth segmentation (on request): {res['segmentation_ms'][0]:.1f} ms")
     print(f"  B-mode 375x550 (probe pressed on the arm): {res['bmode_ms'][0]:.1f} ms (best {res['bmode_ms'][2]:.1f})   goal ≤ 10 ms")
-    for name, label in (("twin", "twin B-mode frame"), ("shadow", "speckle + lumen + 60-column shadow")):
+    labels = [("twin", "twin B-mode frame")] + [(f"twin{i + 2}", lab) for i, (lab, _) in enumerate(more_twins)]
+    for name, label in labels + [("shadow", "speckle + lumen + 60-column shadow")]:
         e = conf[name]
         print(f"  confidence map 550x375, {label}: exact (SuperLU) {e['exact_ms'][0]:.0f} ms; "
               f"fast (tol {TOL:g}) {e['fast_ms'][0]:.0f} ms (best {e['fast_ms'][2]:.0f}, {e['iterations']} CG iterations, "
