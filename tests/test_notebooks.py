@@ -24,8 +24,8 @@ NOTEBOOK_DIR = Path(__file__).resolve().parents[1] / "notebooks"
 # name → (environment for the kernel: the notebook's tiny switch, minimum number of figures)
 NOTEBOOKS = {
     "quickstart.ipynb": ({"RUSS_SIM_NOTEBOOK_TINY": "1"}, 3),
-    # The sweep-analysis notebook goes here when it lands, e.g.
-    # "analysis.ipynb": ({"RUSS_SIM_NOTEBOOK_TINY": "1"}, <its figure count>),
+    # empty RUSS_SIM_SWEEP_DIR: the notebook runs its own tiny icp-convergence sweep first
+    "analysis.ipynb": ({"RUSS_SIM_SWEEP_DIR": ""}, 1),
 }
 TIMEOUT_S = 600  # per cell; the whole tiny quickstart takes ~1 min on 2 loaded cores
 

@@ -38,26 +38,31 @@ def test_policy_info_hides_every_ground_truth_key():
 
 
 @pytest.mark.slow
-@pytest.mark.parametrize("seed, case", [(1, 1), (2, 2)])
+@pytest.mark.parametrize("seed, case", [(0, 1), (1, 1), (2, 2), (3, 2)])
 def test_episode_with_a_random_move(seed, case, monkeypatch):
     import russ_sim.bench.episode as ep
 
     monkeypatch.setattr(ep, "policy_info", lambda info, config: GroundTruthGuard(policy_info(info, config)))
     res = run_episode(seed=seed, config=_config(case), progress=False, record=False)
     s = res.summary
-    assert s["moves_applied"] == 1 and s["moves_detected"] == 1 and s["false_stops"] == 0, s["events"]
+    assert s["moves_applied"] == 1 and s["moves_detected"] == 1, s["events"]
+    # a false stop may happen (the robot in contact occludes the arm); re-registration must
+    # then find no move, and the policy must recognise it and carry on
+    alarms = [e for e in s["events"] if e["kind"] == "false_alarm"]
+    assert s["false_stops"] <= 1 and len(alarms) == s["false_stops"], s["events"]
     assert s["detection_delay_s"][0] < 0.5
-    assert s["resumed"] == [True] and s["sweep_complete"], s["events"]
+    assert all(s["resumed"]) and len(s["resumed"]) == 1 + s["false_stops"] and s["sweep_complete"], s["events"]
     assert s["e_mc_true_mm"][0] < 10.0
     if s["e_mc_mm"][0] is not None:  # case 2: the robot in contact may hide the marker
         assert abs(s["e_mc_mm"][0] - s["e_mc_true_mm"][0]) < 1.0
     assert s["coverage"] >= 0.95
-    # The move is compensated at the junction; the twin's registration (~0.3 mm) leaves the
-    # fine adjustment (Eq. 8–9) less to fix than the robot's ~1 mm return error: measured,
-    # fine is not below registration here (see the README), so only bounds are asserted.
+    # The move is compensated at the junction. The twin's registration leaves 0.1–0.2 mm,
+    # about the frame-to-frame wobble of the reconstructed vessel itself, so the fine
+    # adjustment (Eq. 8–9) is held to "no worse than registration within that floor" here;
+    # over the stitching sweep it is lower on average (README).
     g = s["stitch_gap_mm"]
     assert g["registration"] < 0.05 * g["none"] and g["registration"] < 1.0, g
-    assert g["fine"] < 1.5, g
+    assert g["fine"] < g["registration"] + 0.1, g
     assert not s["safety_stop"] and s["force_max_N"] < res.policy.config.safety_force_n
     # The probe resumed where it stopped, on the phantom: the last frame before the move and
     # the first after it image the same place of the arm (true poses, phantom frame).

@@ -68,7 +68,7 @@ def _segmenters(config: TaskConfig, env):
 def run_episode(seed: int = 0, config: TaskConfig | None = None, out_dir: Path | None = None,
                 progress: bool = True, record: bool = True, max_sim_s: float | None = None,
                 until=None) -> EpisodeResult:
-    """One episode of `config` from `seed`. max_sim_s cuts it short; `until(policy)` ends
+    """One episode of `config` from `seed`. max_sim_s cuts it short; `until(policy, env)` ends
     it as soon as it returns True (a sweep that needs only part of the episode)."""
     from russ_sim.envs.scan_env import ScanEnv
     from russ_sim.policy import MotionAwarePolicy
@@ -97,7 +97,7 @@ def run_episode(seed: int = 0, config: TaskConfig | None = None, out_dir: Path |
         bar = tqdm(total=round(limit, 1), unit="sim s", desc="episode", leave=False, mininterval=0.5)
     terminated = truncated = False
     while not policy.done and not (terminated or truncated) and obs["time"][0] < limit:
-        if until is not None and until(policy):
+        if until is not None and until(policy, env):
             break
         n_frames = len(policy.frames)
         action = policy.act(obs, policy_info(info, config))
@@ -163,14 +163,21 @@ def _summary(seed, config, env, policy, log, us_gt, sim_time, wall_loop, wall_to
             detected += 1
             delays.append(hits[0] - mv.start_s)
     false_stops = len(detections) - detected
-    # e_mc with the true marker positions (Eq. 7 with the policy's T_mc)
-    e_true = []
-    emc_events = [e for e in policy.events if e.kind == "e_mc"]
-    for mv, ev, T_mc in zip(applied, emc_events, policy.T_mc_list):
+    # e_mc per applied move: the first re-registration after the move began (a false
+    # alarm's e_mc before it belongs to no move), from the detected and the true marker
+    e_meas, e_true = [], []
+    emc_events = [e for e in policy.events if e.kind == "e_mc"]  # one per T_mc, in order
+    for mv in applied:
+        k = next((k for k, ev in enumerate(emc_events) if ev.time > mv.start_s), None)
+        if k is None or k >= len(policy.T_mc_list):
+            continue
+        T_mc = policy.T_mc_list[k]
         i0 = max(int(np.searchsorted(t, mv.start_s)) - 1, 0)
-        i1 = min(int(np.searchsorted(t, ev.time)), len(t) - 1)
+        i1 = min(int(np.searchsorted(t, emc_events[k].time)), len(t) - 1)
         p0, p1 = log["marker"][i0], log["marker"][i1]
         e_true.append(1e3 * float(np.linalg.norm(p1 - (T_mc[:3, :3] @ p0 + T_mc[:3, 3]))))
+        e = policy.e_mc_list[k]
+        e_meas.append(1e3 * e if np.isfinite(e) else None)
     # coverage of the planned artery length (phantom x, true pose at planning time)
     coverage = 0.0
     if policy.trajectory is not None and len(t):
@@ -223,7 +230,7 @@ def _summary(seed, config, env, policy, log, us_gt, sim_time, wall_loop, wall_to
         "moves_detected": detected,
         "false_stops": false_stops,
         "detection_delay_s": delays,
-        "e_mc_mm": [1e3 * e if np.isfinite(e) else None for e in policy.e_mc_list],
+        "e_mc_mm": e_meas,
         "e_mc_true_mm": e_true,
         "resumed": list(policy.resumed),
         "sweep_complete": bool(policy.sweep_complete),

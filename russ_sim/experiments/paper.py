@@ -165,8 +165,10 @@ def _motion_episodes(n: int, tiny: bool) -> list[dict]:
     return [_spec(f"case{c}-{i:03d}", SEED_BASE + 600 + 100 * c + i, case=c) for c in (1, 2) for i in range(n)]
 
 
-def _e_mc_measured(policy) -> bool:
-    return any(e.kind == "e_mc" for e in policy.events) or policy.failure is not None
+def _e_mc_measured(policy, env) -> bool:
+    """The move's e_mc is in: an e_mc after the move began (not a false alarm's), or the sweep ended."""
+    starts = [mv.start_s for mv in env._moves]
+    return policy.failure is not None or any(e.kind == "e_mc" and starts and e.time > starts[0] for e in policy.events)
 
 
 def _motion_run(spec: dict, tiny: bool) -> tuple[dict, dict]:

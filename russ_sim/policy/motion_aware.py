@@ -34,6 +34,9 @@ STILL_S = 1.0  # the arm must look still for this long before re-registration
 FRAME_STEP_M = 0.0005  # tracked frames kept every 0.5 mm of probe travel
 FRAME_STRIDE = 2  # tracked images kept at 0.2 mm per pixel
 MARKER_WAIT_S = 3.0  # longest wait for a full-resolution still to read the marker
+# a re-registration that moves the break point less than this found no move (the trigger
+# catches 5 mm / 3°): a false alarm
+FALSE_ALARM_M, FALSE_ALARM_DEG = 0.002, 1.0
 RESUME_BLEND_M = 0.005  # after a move, the scan blends from the break pose into the plan over this path length
 
 
@@ -124,6 +127,11 @@ class MotionAwarePolicy:
             consecutive=max(2, round(0.1 * fps)), robot_margin=0.03,
             average_frames=max(1, round(0.1 * fps)))
         self.trigger = MotionTrigger(segmenter, self._trigger_config)
+        # Eq. 6 on the whole mask only: used once a stop turned out to be a false alarm
+        # (re-registration found no move)
+        from dataclasses import replace
+
+        self._trigger_global = MotionTrigger(segmenter, replace(self._trigger_config, mode="global"))
         self.reset()
 
     # --- bookkeeping ----------------------------------------------------------------
@@ -155,14 +163,19 @@ class MotionAwarePolicy:
         self._last_frame_pos = None
         self.planned_length = 0.0
         self._s_end = np.inf  # arc length where this sweep ends (the path trimmed to the robot's reach)
+        self._quiet_until_s = -np.inf  # whole-mask Dice only before this arc length (after a false alarm)
         self.failure: str | None = None
         self._pending_T_mc = None
         self._resume_pose = None
         self._break_pose = None
-        self.trigger.reset()
+        self._reset_triggers()
 
     def log(self, t: float, kind: str, **detail) -> None:
         self.events.append(Event(float(t), kind, detail))
+
+    def _reset_triggers(self) -> None:
+        self.trigger.reset()
+        self._trigger_global.reset()
 
     def _enter(self, phase: Phase, t: float, **detail) -> None:
         self.phase = phase
@@ -315,7 +328,7 @@ class MotionAwarePolicy:
             else:
                 self._target = (p_now.copy(), self._target[1], 0.0)  # stay, release the force
                 self._enter(Phase.WAIT_STILL, t)
-                self.trigger.reset()
+                self._reset_triggers()
                 self._still_since = None
         elif ph is Phase.RETRACT:
             p, R, arrived = self._segment.at(t)
@@ -325,7 +338,7 @@ class MotionAwarePolicy:
                 self._retract_to_home = False
             elif arrived:
                 self._enter(Phase.WAIT_STILL, t)
-                self.trigger.reset()
+                self._reset_triggers()
                 self._still_since = None
         elif ph is Phase.WAIT_STILL:
             if self._new_camera_frame(t):
@@ -429,6 +442,9 @@ class MotionAwarePolicy:
         if self._new_camera_frame(t):
             arm, robot = self._arm_masks(obs, info)
             check = self.trigger.update_masks(np.asarray(arm, bool), robot)
+            check_global = self._trigger_global.update_masks(np.asarray(arm, bool), robot)
+            if self.s < self._quiet_until_s:
+                check = check_global
             self.dice_log.append((t, check.dice))
             if check.triggered:
                 # The arm began to move up to (lag + consecutive) camera frames earlier: the
@@ -508,6 +524,15 @@ class MotionAwarePolicy:
         self.log(t, "e_mc", e_mc_mm=1e3 * err, resume=bool(resume), basis=basis)
         if not resume:
             return self._end_sweep(t, "e_mc above the threshold" if np.isfinite(err) else "marker not seen")
+        p_break = self._break_pose[:3, 3]
+        shift = float(np.linalg.norm(T_mc[:3, :3] @ p_break + T_mc[:3, 3] - p_break))
+        turn = float(np.degrees(np.linalg.norm(mat_to_rotvec(T_mc[:3, :3]))))
+        if shift < FALSE_ALARM_M and turn < FALSE_ALARM_DEG:
+            # no move found: the stop was a false alarm. The slice scores re-fire on the same
+            # occlusion pattern (measured: 4 more false stops 10 mm apart in one case-2 episode),
+            # so from here on only Eq. 6 on the whole mask — the paper's criterion — may stop the robot
+            self._quiet_until_s = np.inf
+            self.log(t, "false_alarm", shift_mm=1e3 * shift, turn_deg=turn)
         self.T_base_ct = T_mc @ self.T_base_ct
         self.marker_before = marker_after
         # the whole path follows the phantom (rolls and arc lengths stay); resume at the break
@@ -524,7 +549,7 @@ class MotionAwarePolicy:
         p0, R0 = self._start_pose()
         hover = p0 - HOVER_M * R0[:, 2]
         self._segment = Segment(self._target[0], self._target[1], hover, R0, t)
-        self.trigger.reset()
+        self._reset_triggers()
         self._enter(Phase.RETURN, t, s=self.s)
 
     def _end_sweep(self, t, reason) -> None:
