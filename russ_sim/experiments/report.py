@@ -25,6 +25,7 @@ def _save(fig, path: Path) -> str:
     try:
         fig.tight_layout()
         fig.savefig(tmp, dpi=110, format="png")
+        os.chmod(tmp, 0o644)  # mkstemp makes it private
         os.replace(tmp, path)
     finally:
         Path(tmp).unlink(missing_ok=True)
@@ -240,6 +241,7 @@ def write_report(out: Path, experiment: str, keys: list[str] | None = None) -> P
     try:
         with os.fdopen(fd, "w") as f:
             f.write("\n".join(lines) + "\n")
+        os.chmod(tmp, 0o644)
         os.replace(tmp, path)
     except BaseException:
         Path(tmp).unlink(missing_ok=True)
