@@ -14,27 +14,13 @@
 from __future__ import annotations
 
 import argparse
-import json
-import os
 import sys
-import tempfile
 import time
 from pathlib import Path
 
 import numpy as np
 
-
-def _write_json_atomic(path: Path, obj: dict) -> None:
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=path.name + ".", suffix=".tmp")
-    try:
-        with os.fdopen(fd, "w") as f:
-            json.dump(obj, f, indent=2)
-            f.write("\n")
-        os.replace(tmp, path)
-    except BaseException:
-        Path(tmp).unlink(missing_ok=True)
-        raise
+from russ_sim.atomic import write_json
 
 
 def cmd_run(args: argparse.Namespace) -> int:
@@ -97,7 +83,7 @@ def cmd_press_slide(args: argparse.Namespace) -> int:
     print(f"\n  simulated {sim:.1f} s of physics in {wall:.1f} s wall time ({sim / wall:.1f}x real time, incl. metrics)")
     if args.out:
         out = Path(args.out)
-        _write_json_atomic(out / "press_slide.json", {
+        write_json(out / "press_slide.json", {
             "seed": args.seed, "station_m": [x0, y0],
             "press": {k: float(v) for k, v in p._asdict().items()},
             "slide": {k: float(v) for k, v in s._asdict().items() if np.ndim(v) == 0},
@@ -173,7 +159,7 @@ def cmd_eval_seg(args: argparse.Namespace) -> int:
               f"{f['input_size'][0]}x{f['input_size'][1]}: {f['ms_median']:.0f} ms per image (forward only)")
     print("  paper (GTX 1080, 512x512): phantom 0.94 ± 0.04, 5.3 ± 0.6 ms (633); forearm 0.95 ± 0.03, 5.4 ± 0.6 ms (704)")
     if args.out:
-        _write_json_atomic(Path(args.out), {"segmentation": results, "full_width": full, "threads": args.threads})
+        write_json(Path(args.out), {"segmentation": results, "full_width": full, "threads": args.threads})
         print(f"  wrote {args.out}")
     return 0
 
@@ -193,7 +179,7 @@ def cmd_eval_bmode(args: argparse.Namespace) -> int:
     print(f"  missed {r['missed']}/{r['n_with_vessel']}; false detections {r['false_detections']}/{r['n_without_vessel']} "
           f"frames without the vessel; Dice {r['dice_mean']:.4f} ± {r['dice_std']:.4f}; {r['ms_median']:.1f} ms per frame")
     if args.out:
-        _write_json_atomic(Path(args.out), r)
+        write_json(Path(args.out), r)
         print(f"  wrote {args.out}")
     return 0
 
@@ -232,7 +218,7 @@ def cmd_eval_trigger(args: argparse.Namespace) -> int:
         ok &= good
     print(f"  {'all met' if ok else 'NOT all met'}")
     if args.out:
-        _write_json_atomic(Path(args.out), {"config": cfg.__dict__, "backend": args.backend,
+        write_json(Path(args.out), {"config": cfg.__dict__, "backend": args.backend,
                                             "runs": [{**r._asdict(), "delay_s": r.delay_s(fps)} for r in runs]})
         print(f"  wrote {args.out}")
     return 0 if ok else 1

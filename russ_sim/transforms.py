@@ -74,6 +74,11 @@ def rot_x(angle: float) -> np.ndarray:
     return np.array([[1.0, 0.0, 0.0], [0.0, c, -s], [0.0, s, c]])
 
 
+def axis_rotation(axis: np.ndarray, angle: float) -> np.ndarray:
+    """Rotation matrix of `angle` (rad) about the unit vector `axis`."""
+    return quat_to_mat(rotvec_to_quat(np.asarray(axis, float) * angle))
+
+
 def yaw_quat(yaw: float) -> np.ndarray:
     """Quaternion of a rotation by `yaw` (rad) about z."""
     return np.array([np.cos(yaw / 2), 0.0, 0.0, np.sin(yaw / 2)])

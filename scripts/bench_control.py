@@ -16,17 +16,16 @@ Measured in one run on this machine:
 from __future__ import annotations
 
 import argparse
-import json
 import os
 import platform
 import sys
-import tempfile
 import time
 from pathlib import Path
 
 import mujoco
 import numpy as np
 
+from russ_sim.atomic import write_json
 from russ_sim.bench.contact import approach, skin_point, phantom_pose, probe_down_quat, slide
 from russ_sim.control import ControlLoop, Target, impedance_torques, robot_index
 from russ_sim.control.wrench import WrenchEstimatorState, estimate_wrench
@@ -236,11 +235,7 @@ def main() -> int:
     print(f"  convex hull of the skin mesh (not used): sits up to {sc['hull_gap_max_mm']:.2f} mm "
           f"(mean {sc['hull_gap_mean_mm']:.2f} mm) above the true skin on the same path")
     if args.out:
-        args.out.parent.mkdir(parents=True, exist_ok=True)
-        fd, tmp = tempfile.mkstemp(dir=args.out.parent, suffix=".tmp")
-        with os.fdopen(fd, "w") as f:
-            json.dump(res, f, indent=2)
-        os.replace(tmp, args.out)
+        write_json(args.out, res)
         print(f"wrote {args.out}")
     return 0
 

@@ -13,7 +13,6 @@ import json
 import os
 import platform
 import sys
-import tempfile
 import time
 from pathlib import Path
 
@@ -22,6 +21,7 @@ import russ_sim  # noqa: F401  (first: headless GL backend before mujoco loads)
 import mujoco
 import numpy as np
 
+from russ_sim.atomic import write_json
 from russ_sim.scene import build_model, reset_to_home
 from russ_sim.sensors import CameraConfig, RGBDCamera
 
@@ -126,11 +126,7 @@ def main() -> int:
     if args.out:
         out = {"figures_ms": res, "settings": {"camera": cfg.__dict__},
                "machine": {"cpu_count": os.cpu_count(), "platform": platform.platform(), "mujoco": mujoco.__version__}}
-        args.out.parent.mkdir(parents=True, exist_ok=True)
-        fd, tmp = tempfile.mkstemp(dir=args.out.parent, suffix=".tmp")
-        with os.fdopen(fd, "w") as f:
-            json.dump(out, f, indent=2, default=str)
-        os.replace(tmp, args.out)
+        write_json(args.out, json.loads(json.dumps(out, default=str)))  # dataclass fields as text
         print(f"wrote {args.out}")
     return 0
 

@@ -18,15 +18,15 @@ zero-action policies, and exits 1 if the agent does not beat the random policy.
 from __future__ import annotations
 
 import argparse
-import os
 import sys
-import tempfile
 import time
 from pathlib import Path
 
 import russ_sim  # noqa: F401  (first: the headless GL backend before MuJoCo loads)
 
 import numpy as np
+
+from russ_sim.atomic import atomic_path
 
 EVAL_SEED0 = 10_000  # evaluation seeds EVAL_SEED0 + i: never the training episodes' draws
 
@@ -57,15 +57,8 @@ def atomic_save(model, out: Path) -> Path:
     out = Path(out)
     if out.suffix != ".zip":
         out = out.with_suffix(".zip")  # SB3 appends .zip otherwise
-    out.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(dir=out.parent, prefix=out.stem + ".", suffix=".zip.tmp")
-    os.close(fd)
-    try:
-        with open(tmp, "wb") as f:  # a file object: SB3 writes it as given (no suffix games)
-            model.save(f)
-        os.replace(tmp, out)
-    finally:
-        Path(tmp).unlink(missing_ok=True)
+    with atomic_path(out, ".zip.tmp") as tmp, open(tmp, "wb") as f:  # a file object: SB3 writes it as given
+        model.save(f)
     return out
 
 

@@ -53,7 +53,10 @@ def test_each_experiment_runs_tiny_and_reports(experiment, tmp_path):
         assert 0.0 <= res["vessel_in_view_fraction"] <= 1.0
     elif experiment == "motion":
         assert res["moves_detected"] == 1 and res["e_mc_true_mm"][0] < 10.0
-        assert "t-test" not in report or "p =" in report
+        cases = {r["params"]["case"]: r["result"] for r in rows}
+        for c, label in ((1, "robot away"), (2, "robot in contact")):  # each case's row carries its own e_mc
+            emc = cases[c]["e_mc_mm"][0]
+            assert f"| {c} ({label}) | 1 | 1 | {'—' if emc is None else f'{emc:.2f} ± 0.00'} |" in report
     elif experiment == "stitching":
         assert res["stitch_gap_mm"]["none"] is not None and res["stitch_gap_mm"]["none"] > res["stitch_gap_mm"]["registration"]
 

@@ -5,9 +5,6 @@ only (the oracle ablations excepted); the metrics here read ground truth."""
 
 from __future__ import annotations
 
-import json
-import os
-import tempfile
 import time
 from functools import lru_cache
 from pathlib import Path
@@ -15,6 +12,7 @@ from typing import NamedTuple
 
 import numpy as np
 
+from russ_sim.atomic import atomic_path, plain, write_json
 from russ_sim.config import TaskConfig, load_task
 
 # info keys that carry ground truth: hidden from the policy (tests check it never needs them)
@@ -248,30 +246,9 @@ def _summary(seed, config, env, policy, log, us_gt, sim_time, wall_loop, wall_to
         "sim_time_s": sim_time,
         "wall_time_s": wall_total,
         "real_time_factor": sim_time / wall_loop if wall_loop > 0 else None,
-        "events": [{"t": round(e.time, 3), "kind": e.kind, **{k: _jsonable(v) for k, v in e.detail.items()}}
+        "events": [{"t": round(e.time, 3), "kind": e.kind, **{k: plain(v) for k, v in e.detail.items()}}
                    for e in policy.events],
     }
-
-
-def _jsonable(v):
-    if isinstance(v, (np.floating, float)):
-        return None if not np.isfinite(v) else float(v)
-    if isinstance(v, (np.integer,)):
-        return int(v)
-    if isinstance(v, np.bool_):
-        return bool(v)
-    return v
-
-
-def _atomic_write_text(path: Path, text: str) -> None:
-    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=path.name + ".", suffix=".tmp")
-    try:
-        with os.fdopen(fd, "w") as f:
-            f.write(text)
-        os.replace(tmp, path)
-    except BaseException:
-        Path(tmp).unlink(missing_ok=True)
-        raise
 
 
 def write_outputs(out: Path, summary: dict, policy, log: dict, record: bool = True) -> None:
@@ -290,7 +267,7 @@ def write_outputs(out: Path, summary: dict, policy, log: dict, record: bool = Tr
     _plot(out / "episode.png", summary, policy, log)
     if record:
         _record(out / "episode.rrd", policy, log)
-    _atomic_write_text(out / "summary.json", json.dumps(summary, indent=2, default=_jsonable) + "\n")
+    write_json(out / "summary.json", summary)
 
 
 def _plot(path: Path, summary, policy, log) -> None:
@@ -322,23 +299,16 @@ def _plot(path: Path, summary, policy, log) -> None:
     fig.suptitle(f"seed {summary['seed']}: coverage {summary['coverage']:.2f}, moves {summary['moves_applied']}, "
                  f"detected {summary['moves_detected']}, RTF {summary['real_time_factor'] or 0:.2f}")
     fig.tight_layout()
-    fd, tmp = tempfile.mkstemp(dir=path.parent, suffix=".png")
-    os.close(fd)
-    try:
+    with atomic_path(path, ".png") as tmp:
         fig.savefig(tmp, dpi=110, format="png")
-        os.replace(tmp, path)
-    finally:
-        Path(tmp).unlink(missing_ok=True)
 
 
 def _record(path: Path, policy, log) -> None:
     import rerun as rr
 
-    fd, tmp = tempfile.mkstemp(dir=path.parent, suffix=".rrd")
-    os.close(fd)
-    try:
+    with atomic_path(path, ".rrd") as tmp:
         rec = rr.RecordingStream(application_id="russ_sim")
-        rec.save(tmp)
+        rec.save(str(tmp))
         if policy.trajectory is not None:
             rec.log("world/plan", rr.LineStrips3D([policy.trajectory.positions]), static=True)
         if len(log["time"]):
@@ -355,9 +325,6 @@ def _record(path: Path, policy, log) -> None:
             rec.log("events", rr.TextLog(e.kind))
         rec.flush()
         del rec
-        os.replace(tmp, path)
-    finally:
-        Path(tmp).unlink(missing_ok=True)
 
 
 def print_summary(s: dict) -> None:

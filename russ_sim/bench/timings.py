@@ -3,14 +3,14 @@ calls after a warm-up, on the machine and settings reported with them."""
 
 from __future__ import annotations
 
-import json
 import os
 import platform
-import tempfile
 import time
 from pathlib import Path
 
 import numpy as np
+
+from russ_sim.atomic import write_json
 
 
 def _median_ms(fn, repeats: int) -> float:
@@ -120,14 +120,5 @@ def write_bench(path: Path, repeats: int = 10, episode_s: float = 20.0) -> dict:
                     "mujoco": mujoco.__version__, "torch": torch.__version__,
                     "load_average_1min": os.getloadavg()[0]},
     }
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(dir=path.parent, suffix=".tmp")
-    try:
-        with os.fdopen(fd, "w") as f:
-            json.dump(report, f, indent=2)
-        os.replace(tmp, path)
-    except BaseException:
-        Path(tmp).unlink(missing_ok=True)
-        raise
+    write_json(Path(path), report)
     return report

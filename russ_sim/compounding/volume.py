@@ -3,14 +3,13 @@ vessel mask volume; written as NRRD with its geometry."""
 
 from __future__ import annotations
 
-import os
-import tempfile
 from pathlib import Path
 from typing import NamedTuple
 
 import nrrd
 import numpy as np
 
+from russ_sim.atomic import atomic_path
 from russ_sim.compounding.frames import TrackedFrame, frame_points
 from russ_sim.sensors.ultrasound import UltrasoundConfig
 
@@ -67,13 +66,7 @@ def write_nrrd(volume: Volume, path: Path) -> tuple[Path, Path]:
               "space origin": volume.origin * 1e3, "kinds": ["domain"] * 3}
     out = []
     for data, p in ((volume.intensity, path), (volume.vessel, path.with_name(path.stem + "_vessel.nrrd"))):
-        fd, tmp = tempfile.mkstemp(dir=p.parent, suffix=".nrrd.tmp")
-        os.close(fd)
-        try:
-            nrrd.write(tmp, data, header)
-            os.replace(tmp, p)
-        except BaseException:
-            Path(tmp).unlink(missing_ok=True)
-            raise
+        with atomic_path(p, ".nrrd.tmp") as tmp:
+            nrrd.write(str(tmp), data, header)
         out.append(p)
     return out[0], out[1]

@@ -138,7 +138,7 @@ def _episode(seed: int, task: str, until=None, **overrides) -> tuple[dict, dict]
 
     cfg = load_task(task, **overrides)
     s = run_episode(seed=seed, config=cfg, progress=False, record=False, until=until).summary
-    return s, {"task": task, **{k: (list(v) if isinstance(v, tuple) else v) for k, v in dataclasses.asdict(cfg).items()}}
+    return s, {"task": task, **_config_dict(cfg)}
 
 
 # confidence correction: a static sweep with an in-plane tilt error in the plan (the

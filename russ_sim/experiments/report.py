@@ -4,12 +4,12 @@ Rebuilt from results.jsonl each time (so a resumed sweep's report covers every e
 
 from __future__ import annotations
 
-import os
-import tempfile
 import time
 from pathlib import Path
 
 import numpy as np
+
+from russ_sim.atomic import atomic_path, write_text
 
 
 def _ms(v, fmt: str = ".2f") -> str:
@@ -20,15 +20,9 @@ def _ms(v, fmt: str = ".2f") -> str:
 
 
 def _save(fig, path: Path) -> str:
-    fd, tmp = tempfile.mkstemp(dir=path.parent, suffix=".png")
-    os.close(fd)
-    try:
-        fig.tight_layout()
+    fig.tight_layout()
+    with atomic_path(path, ".png") as tmp:
         fig.savefig(tmp, dpi=110, format="png")
-        os.chmod(tmp, 0o644)  # mkstemp makes it private
-        os.replace(tmp, path)
-    finally:
-        Path(tmp).unlink(missing_ok=True)
     return path.name
 
 
@@ -237,13 +231,5 @@ def write_report(out: Path, experiment: str, keys: list[str] | None = None) -> P
         lines += ["", f"Wall time per episode: median {np.median(wall):.1f} s, total {sum(wall) / 60:.1f} worker-minutes. "
                       "Per-episode results with the resolved settings: `results.jsonl`."]
     path = out / "report.md"
-    fd, tmp = tempfile.mkstemp(dir=out, suffix=".md.tmp")
-    try:
-        with os.fdopen(fd, "w") as f:
-            f.write("\n".join(lines) + "\n")
-        os.chmod(tmp, 0o644)
-        os.replace(tmp, path)
-    except BaseException:
-        Path(tmp).unlink(missing_ok=True)
-        raise
+    write_text(path, "\n".join(lines) + "\n")
     return path

@@ -20,6 +20,8 @@ import traceback
 from collections.abc import Callable, Iterable
 from pathlib import Path
 
+from russ_sim.atomic import jsonable, write_text
+
 RESULTS = "results.jsonl"
 MANIFEST = "sweep.json"
 
@@ -31,22 +33,6 @@ def _version() -> str:
         return version("russ_sim")
     except PackageNotFoundError:  # running from a source tree that was not installed
         return "unknown"
-
-
-def _atomic_write(path: Path, text: str) -> None:
-    import tempfile
-
-    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=path.name + ".", suffix=".tmp")
-    try:
-        with os.fdopen(fd, "w") as f:
-            f.write(text)
-            f.flush()
-            os.fsync(f.fileno())
-        os.chmod(tmp, 0o644)  # mkstemp makes it private; results are for reading
-        os.replace(tmp, path)
-    except BaseException:
-        Path(tmp).unlink(missing_ok=True)
-        raise
 
 
 def read_results(out: Path, repair: bool = False) -> list[dict]:
@@ -68,7 +54,7 @@ def read_results(out: Path, repair: bool = False) -> list[dict]:
                 bad += 1
     if bad and repair:
         print(f"russ-sim sweep: dropping {bad} incomplete line(s) of {path}", file=sys.stderr)
-        _atomic_write(path, "".join(good))
+        write_text(path, "".join(good))
     return rows
 
 
@@ -82,25 +68,11 @@ def finished(rows: Iterable[dict]) -> dict[str, dict]:
 
 
 def _append(path: Path, row: dict) -> None:
-    line = json.dumps(row, default=_jsonable) + "\n"
+    line = json.dumps(row, default=jsonable) + "\n"
     with open(path, "a") as f:  # one write of one whole line, then to disk
         f.write(line)
         f.flush()
         os.fsync(f.fileno())
-
-
-def _jsonable(v):
-    import numpy as np
-
-    if isinstance(v, np.ndarray):
-        return v.tolist()
-    if isinstance(v, (np.floating,)):
-        return float(v) if np.isfinite(v) else None
-    if isinstance(v, np.integer):
-        return int(v)
-    if isinstance(v, np.bool_):
-        return bool(v)
-    raise TypeError(f"not JSON serialisable: {type(v).__name__}")
 
 
 def _worker_init() -> None:
@@ -142,7 +114,7 @@ def _check_manifest(out: Path, experiment: str, tiny: bool) -> None:
             raise ValueError(f"{out} holds a different sweep ({', '.join(f'{k}: {a!r} there, {b!r} asked' for k, (a, b) in clash.items())}); "
                              "use another --out or the same settings")
         return
-    _atomic_write(path, json.dumps({**want, "version": _version(), "created": time.strftime("%Y-%m-%dT%H:%M:%S%z"),
+    write_text(path, json.dumps({**want, "version": _version(), "created": time.strftime("%Y-%m-%dT%H:%M:%S%z"),
                                     "python": platform.python_version(), "machine": platform.platform(),
                                     "cpu_count": os.cpu_count()}, indent=2) + "\n")
 

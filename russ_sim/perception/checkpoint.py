@@ -7,12 +7,12 @@ how to make a new one, instead of a torch traceback.
 
 from __future__ import annotations
 
-import os
-import tempfile
 from pathlib import Path
 from typing import Any
 
 import torch
+
+from russ_sim.atomic import atomic_path
 
 FORMAT = "russ_sim.perception.checkpoint/1"
 # Shipped inside the package (package-data), unlike assets/ which paths.py resolves.
@@ -38,15 +38,8 @@ def save_checkpoint(path: Path, *, arch: str, arch_config: dict, state_dict: dic
     blob = {"format": FORMAT, "arch": arch, "arch_config": dict(arch_config),
             "state_dict": {k: v.detach().cpu().contiguous() for k, v in state_dict.items()},
             "train_config": dict(train_config), "metrics": dict(metrics)}
-    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=path.name + ".", suffix=".tmp")
-    os.close(fd)
-    try:
+    with atomic_path(path) as tmp:
         torch.save(blob, tmp)
-        os.chmod(tmp, 0o644)  # mkstemp makes it private; a shipped file is read by everyone
-        os.replace(tmp, path)
-    except BaseException:
-        Path(tmp).unlink(missing_ok=True)
-        raise
 
 
 def read_checkpoint(path: Path, arch: str) -> dict[str, Any]:

@@ -9,13 +9,12 @@ from __future__ import annotations
 import hashlib
 import io
 import json
-import os
 import re
-import tempfile
 from pathlib import Path
 
 import numpy as np
 
+from russ_sim.atomic import write_bytes
 from russ_sim.phantom.geometry import LABELS, ArmPhantom, PhantomParams
 
 CT_SPACING = 0.0005  # m, isotropic voxel of the label volume
@@ -31,19 +30,6 @@ MARKER_POS = (0.19, 0.082)  # (x, y) on the board, phantom frame
 TISSUE_STIFFNESS = 1500.0  # N/m = 1.5 N/mm → ~3.3 mm indentation at 5 N
 TISSUE_DAMPING = 20.0  # N·s/m
 SURFACE_MASS = 0.05  # kg, moving mass of the compliant surface (gravity-compensated)
-
-
-def _atomic_write_bytes(path: Path, data: bytes) -> None:
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=path.name + ".", suffix=".tmp")
-    try:
-        with os.fdopen(fd, "wb") as f:
-            f.write(data)
-        os.chmod(tmp, 0o644)
-        os.replace(tmp, path)
-    except BaseException:
-        Path(tmp).unlink(missing_ok=True)
-        raise
 
 
 def skin_mesh(ph: ArmPhantom) -> tuple[np.ndarray, np.ndarray]:
@@ -148,7 +134,7 @@ def _write_stl(path: Path, verts: np.ndarray, faces: np.ndarray) -> None:
     rec["n"] = n
     rec["v"] = tri
     header = b"russ_sim arm phantom".ljust(80, b" ")
-    _atomic_write_bytes(path, header + np.uint32(len(faces)).tobytes() + rec.tobytes())
+    write_bytes(path, header + np.uint32(len(faces)).tobytes() + rec.tobytes())
 
 
 def _write_nrrd(path: Path, vol: np.ndarray, origin: np.ndarray, spacing: float) -> None:
@@ -169,7 +155,7 @@ def _write_nrrd(path: Path, vol: np.ndarray, origin: np.ndarray, spacing: float)
     # pynrrd stamps the write time into a header comment; pin it so files are reproducible.
     data = re.sub(rb"# on [^\n]*\(GMT\)\.\n", b"# written by russ_sim.phantom.generate (deterministic)\n",
                   buf.getvalue(), count=1)
-    _atomic_write_bytes(path, data)
+    write_bytes(path, data)
 
 
 def _marker_png(path: Path) -> None:
@@ -183,7 +169,7 @@ def _marker_png(path: Path) -> None:
     ok, buf = cv2.imencode(".png", img)
     if not ok:
         raise RuntimeError("OpenCV failed to encode the ArUco marker PNG")
-    _atomic_write_bytes(path, buf.tobytes())
+    write_bytes(path, buf.tobytes())
 
 
 def phantom_mjcf(ph: ArmPhantom, xs: np.ndarray, ys: np.ndarray, H: np.ndarray) -> str:
@@ -255,7 +241,7 @@ def generate(out_dir: Path, params: PhantomParams | None = None) -> dict[str, st
     _write_nrrd(out_dir / "arm_ct.nrrd", vol, origin, CT_SPACING)
     xs, ys, H = heightfield(ph)
     _marker_png(out_dir / "aruco_marker.png")
-    _atomic_write_bytes(out_dir / "arm_phantom.xml", phantom_mjcf(ph, xs, ys, H).encode())
+    write_bytes(out_dir / "arm_phantom.xml", phantom_mjcf(ph, xs, ys, H).encode())
     meta = {
         "params": ph.params.to_dict(),
         "labels": LABELS,
@@ -268,6 +254,6 @@ def generate(out_dir: Path, params: PhantomParams | None = None) -> dict[str, st
         "marker": {"dictionary": MARKER_DICT, "id": MARKER_ID, "size_m": MARKER_SIZE,
                    "center_xy_m": list(MARKER_POS)},
     }
-    _atomic_write_bytes(out_dir / "phantom.json", (json.dumps(meta, indent=2, sort_keys=True) + "\n").encode())
+    write_bytes(out_dir / "phantom.json", (json.dumps(meta, indent=2, sort_keys=True) + "\n").encode())
     names = ["arm_skin.stl", "arm_artery.stl", "arm_ct.nrrd", "aruco_marker.png", "arm_phantom.xml", "phantom.json"]
     return {n: hashlib.sha256((out_dir / n).read_bytes()).hexdigest() for n in names}

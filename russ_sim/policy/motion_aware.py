@@ -163,7 +163,7 @@ class MotionAwarePolicy:
         self._last_frame_pos = None
         self.planned_length = 0.0
         self._s_end = np.inf  # arc length where this sweep ends (the path trimmed to the robot's reach)
-        self._quiet_until_s = -np.inf  # whole-mask Dice only before this arc length (after a false alarm)
+        self._whole_mask_only = False  # after a false alarm only Eq. 6 on the whole mask stops the robot
         self.failure: str | None = None
         self._pending_T_mc = None
         self._resume_pose = None
@@ -441,10 +441,8 @@ class MotionAwarePolicy:
                     self.log(t, "confidence_correction", theta_deg=float(np.degrees(ang.theta)), index=i)
         if self._new_camera_frame(t):
             arm, robot = self._arm_masks(obs, info)
-            check = self.trigger.update_masks(np.asarray(arm, bool), robot)
-            check_global = self._trigger_global.update_masks(np.asarray(arm, bool), robot)
-            if self.s < self._quiet_until_s:
-                check = check_global
+            trigger = self._trigger_global if self._whole_mask_only else self.trigger
+            check = trigger.update_masks(np.asarray(arm, bool), robot)
             self.dice_log.append((t, check.dice))
             if check.triggered:
                 # The arm began to move up to (lag + consecutive) camera frames earlier: the
@@ -531,7 +529,7 @@ class MotionAwarePolicy:
             # no move found: the stop was a false alarm. The slice scores re-fire on the same
             # occlusion pattern (measured: 4 more false stops 10 mm apart in one case-2 episode),
             # so from here on only Eq. 6 on the whole mask — the paper's criterion — may stop the robot
-            self._quiet_until_s = np.inf
+            self._whole_mask_only = True
             self.log(t, "false_alarm", shift_mm=1e3 * shift, turn_deg=turn)
         self.T_base_ct = T_mc @ self.T_base_ct
         self.marker_before = marker_after

@@ -14,6 +14,7 @@ from dataclasses import dataclass
 from functools import lru_cache
 from typing import NamedTuple
 
+import cv2
 import numpy as np
 import open3d as o3d
 
@@ -174,3 +175,21 @@ def camera_cloud(
     if len(out) < config.min_points:
         raise ValueError(f"only {len(out)} points left after removing the table and the robot; need {config.min_points}")
     return CameraCloud(out, plane, len(pts), T_base_camera[:3, 3].copy())
+
+
+def rays_on_depth_plane(pixels_px: np.ndarray, polygon_px: np.ndarray, depth: np.ndarray, K: np.ndarray, what: str,
+                        min_pixels: int, threshold: float, iterations: int) -> np.ndarray:
+    """Where the camera rays through `pixels_px` (N, 2) meet the plane fitted (RANSAC,
+    Open3D) to the valid depth pixels inside the integer polygon `polygon_px`: points (N, 3)
+    in {c}. Sub-pixel corners get the plane's depth, not one noisy pixel's."""
+    mask = np.zeros(depth.shape, dtype=np.uint8)
+    cv2.fillConvexPoly(mask, np.asarray(polygon_px, dtype=np.int32), 1)
+    pts = depth_to_points(depth, K, mask > 0)
+    if len(pts) < min_pixels:
+        raise ValueError(f"only {len(pts)} valid depth pixels on the {what}; need {min_pixels}")
+    o3d.utility.random.seed(0)
+    plane, _ = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(pts)).segment_plane(threshold, 3, iterations)
+    n, d = np.asarray(plane[:3]), float(plane[3])
+    px = np.atleast_2d(np.asarray(pixels_px, dtype=np.float64))
+    rays = np.column_stack([(px[:, 0] - K[0, 2]) / K[0, 0], (px[:, 1] - K[1, 2]) / K[1, 1], np.ones(len(px))])
+    return rays * (-d / (rays @ n))[:, None]

@@ -19,6 +19,7 @@ import numpy as np
 import open3d as o3d
 
 from russ_sim.control import ControlLoop, Target
+from russ_sim.registration.clouds import rays_on_depth_plane
 from russ_sim.registration.scenes import Chessboard
 from russ_sim.transforms import apply
 
@@ -67,20 +68,7 @@ def corners_in_camera(corners_px: np.ndarray, depth: np.ndarray, K: np.ndarray, 
     """3D corners in {c}: rays through the corner pixels meet the board plane fitted
     (RANSAC, Open3D) to the valid depth pixels inside the corners' hull."""
     hull = cv2.convexHull(corners_px.astype(np.float32)).astype(np.int32)
-    mask = np.zeros(depth.shape, dtype=np.uint8)
-    cv2.fillConvexPoly(mask, hull, 1)
-    v, u = np.nonzero((mask > 0) & (depth > 0))
-    if u.size < 50:
-        raise ValueError(f"only {u.size} valid depth pixels on the chessboard; need 50")
-    z = depth[v, u].astype(np.float64)
-    pts = np.column_stack([(u - K[0, 2]) * z / K[0, 0], (v - K[1, 2]) * z / K[1, 1], z])
-    o3d.utility.random.seed(0)
-    plane, _ = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(pts)).segment_plane(threshold, 3, 500)
-    n, d = np.asarray(plane[:3]), float(plane[3])
-    rays = np.column_stack([(corners_px[:, 0] - K[0, 2]) / K[0, 0], (corners_px[:, 1] - K[1, 2]) / K[1, 1],
-                            np.ones(len(corners_px))])
-    t = -d / (rays @ n)
-    return rays * t[:, None]
+    return rays_on_depth_plane(corners_px, hull, depth, K, "chessboard", 50, threshold, 500)
 
 
 def touch_points(loop: ControlLoop, points_base: np.ndarray, quat: np.ndarray, hover: float = 0.03,

@@ -16,9 +16,9 @@ from typing import NamedTuple
 
 import cv2
 import numpy as np
-import open3d as o3d
 
 from russ_sim.phantom.files import phantom_meta
+from russ_sim.registration.clouds import rays_on_depth_plane
 from russ_sim.transforms import apply
 
 RESUME_THRESHOLD = 0.01  # m: resume the sweep when e_mc < 1 cm (Sec. III-C)
@@ -77,18 +77,7 @@ def _depth_refined(centre_px: np.ndarray, quad: np.ndarray, depth: np.ndarray, K
     """Ray through `centre_px` meets the plane fitted (RANSAC) to the depth inside the quad,
     shrunk by 20 % towards its centre to stay off the marker's edge pixels."""
     inner = centre_px + 0.8 * (quad - centre_px)
-    mask = np.zeros(depth.shape, dtype=np.uint8)
-    cv2.fillConvexPoly(mask, np.rint(inner).astype(np.int32), 1)
-    v, u = np.nonzero((mask > 0) & (depth > 0))
-    if u.size < 20:
-        raise ValueError(f"only {u.size} valid depth pixels on the marker; need 20")
-    z = depth[v, u].astype(np.float64)
-    pts = np.column_stack([(u - K[0, 2]) * z / K[0, 0], (v - K[1, 2]) * z / K[1, 1], z])
-    o3d.utility.random.seed(0)
-    plane, _ = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(pts)).segment_plane(0.003, 3, 200)
-    n, dd = np.asarray(plane[:3]), float(plane[3])
-    ray = np.array([(centre_px[0] - K[0, 2]) / K[0, 0], (centre_px[1] - K[1, 2]) / K[1, 1], 1.0])
-    return ray * (-dd / (ray @ n))
+    return rays_on_depth_plane(centre_px, np.rint(inner).astype(np.int32), depth, K, "marker", 20, 0.003, 200)[0]
 
 
 def e_mc(p_before: np.ndarray, p_after: np.ndarray, T_mc: np.ndarray) -> float:

@@ -36,7 +36,7 @@ from russ_sim.phantom import ArmPhantom
 from russ_sim.scene import SceneConfig, build_spec, reset_to_home
 from russ_sim.scene.render import RGBDRenderer
 from russ_sim.sensors.camera import SEG_CLASSES, CameraConfig, RGBDCamera, camera_pose, depth_to_points, intrinsics
-from russ_sim.transforms import apply, invert, make_transform
+from russ_sim.transforms import apply, axis_rotation, invert, make_transform
 
 VARIANTS = ("arm", "forearm")
 TAPE_STATIONS = (-0.04, 0.0, 0.04)  # phantom x of the tape band centre (elbow at x = 0)
@@ -170,14 +170,6 @@ def _rot_z(a: float) -> np.ndarray:
     return np.array([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]])
 
 
-def _rot_axis(axis: np.ndarray, a: float) -> np.ndarray:
-    q = np.empty(4)
-    mujoco.mju_axisAngle2Quat(q, axis, a)
-    R = np.empty(9)
-    mujoco.mju_quat2Mat(R, q)
-    return R.reshape(3, 3)
-
-
 class ArmSceneRenderer:
     """Renders `LabelledFrame`s of randomised scenes. Holds GL contexts: reuse, then `close`."""
 
@@ -292,7 +284,7 @@ class ArmSceneRenderer:
             z_p = np.array([0.0, 0.0, -1.0])
             R = np.column_stack([x_p, np.cross(z_p, x_p), z_p])
             R = _rot_z(rng.uniform(-0.5, 0.5)) @ R
-            R = _rot_axis(R[:, 0], rng.uniform(-0.3, 0.3)) @ _rot_axis(R[:, 1], rng.uniform(-0.2, 0.2)) @ R
+            R = axis_rotation(R[:, 0], rng.uniform(-0.3, 0.3)) @ axis_rotation(R[:, 1], rng.uniform(-0.2, 0.2)) @ R
             # Seed the IK from home with joint1 turned towards the point.
             d.qpos[self._ik.qadr[0]] = np.arctan2(point[1], point[0])
             self._ik.solve(d, point, R)

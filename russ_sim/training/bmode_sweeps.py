@@ -21,16 +21,9 @@ from russ_sim.phantom import ArmPhantom
 from russ_sim.phantom.files import load_ct
 from russ_sim.scene import SceneConfig, build_model, reset_to_home
 from russ_sim.sensors.ultrasound import BModeFrame, UltrasoundConfig, UltrasoundProbe
+from russ_sim.transforms import axis_rotation
 
 PROBE_VARIANTS = ((0, 60.0), (1, 55.0), (2, 65.0), (3, 60.0))  # (scatterer seed, dynamic range dB)
-
-
-def _axis_rotation(axis: np.ndarray, angle: float) -> np.ndarray:
-    q = np.empty(4)
-    mujoco.mju_axisAngle2Quat(q, axis, angle)
-    R = np.empty(9)
-    mujoco.mju_quat2Mat(R, q)
-    return R.reshape(3, 3)
 
 
 class BModeSweepRenderer:
@@ -79,9 +72,9 @@ class BModeSweepRenderer:
             x_p = np.array([1.0, 0.0, 0.0])
             z_p = np.array([0.0, 0.0, -1.0])
             R = np.column_stack([x_p, np.cross(z_p, x_p), z_p])
-            R = _axis_rotation(np.array([0.0, 0.0, 1.0]), yaw) @ R
-            R = _axis_rotation(R[:, 1], pitch) @ R
-            R = _axis_rotation(R[:, 0], roll[k]) @ R
+            R = axis_rotation(np.array([0.0, 0.0, 1.0]), yaw) @ R
+            R = axis_rotation(R[:, 1], pitch) @ R
+            R = axis_rotation(R[:, 0], roll[k]) @ R
             skin = float(self.phantom.top_height(x, y)[0, 0])
             depth = indent + rng.normal(0.0, 0.0002)
             self.place(np.array([x, y, skin - depth]), R, max(depth, 0.0))
