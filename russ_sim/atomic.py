@@ -61,5 +61,21 @@ def jsonable(v):
     raise TypeError(f"not JSON serialisable: {type(v).__name__}")
 
 
+def _strict(o):
+    """Containers walked, NumPy values and non-finite floats made plain (json would write NaN)."""
+    if isinstance(o, dict):
+        return {k: _strict(v) for k, v in o.items()}
+    if isinstance(o, (list, tuple)):
+        return [_strict(v) for v in o]
+    if isinstance(o, np.ndarray):
+        return _strict(o.tolist())
+    return plain(o)
+
+
+def dumps(obj, indent: int | None = None) -> str:
+    """Strict JSON text (NaN/inf as null, NumPy values as Python ones); others must be JSON types."""
+    return json.dumps(_strict(obj), indent=indent, default=jsonable, allow_nan=False)
+
+
 def write_json(path: Path, obj) -> None:
-    write_text(path, json.dumps(obj, indent=2, default=jsonable) + "\n")
+    write_text(path, dumps(obj, indent=2) + "\n")

@@ -20,7 +20,7 @@ import traceback
 from collections.abc import Callable, Iterable
 from pathlib import Path
 
-from russ_sim.atomic import jsonable, write_text
+from russ_sim.atomic import dumps, write_text
 
 RESULTS = "results.jsonl"
 MANIFEST = "sweep.json"
@@ -68,7 +68,7 @@ def finished(rows: Iterable[dict]) -> dict[str, dict]:
 
 
 def _append(path: Path, row: dict) -> None:
-    line = json.dumps(row, default=jsonable) + "\n"
+    line = dumps(row) + "\n"
     with open(path, "a") as f:  # one write of one whole line, then to disk
         f.write(line)
         f.flush()
