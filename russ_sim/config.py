@@ -77,6 +77,7 @@ class TaskConfig:
     max_roll_deg: float = 15.0  # the accumulated in-plane correction of any pose stays within this
     dice_threshold: float = 0.95  # T_dice, Eq. 6
     dice_lag_frames: int = 6  # j in Eq. 6 (camera frames; 0.18 s at 33 fps)
+    registration_frames: int = 5  # depth frames of the still scene averaged into P_c (registration.average_depth)
     resume_threshold_m: float = 0.01  # e_mc < 1 cm → resume (Eq. 7)
     resume_without_marker: bool = True  # marker hidden: resume if the registration is good (ours)
     mask_backend: str = "learned"  # arm mask: "learned" (UNet-VGG16), "threshold" (colour/depth baseline), "oracle" (GT)
@@ -132,6 +133,8 @@ class TaskConfig:
             raise ValueError(f"dice_threshold must be in (0, 1), got {self.dice_threshold}")
         if not (isinstance(self.dice_lag_frames, int) and self.dice_lag_frames >= 1):
             raise ValueError(f"dice_lag_frames must be an integer >= 1, got {self.dice_lag_frames!r}")
+        if not (isinstance(self.registration_frames, int) and self.registration_frames >= 1):
+            raise ValueError(f"registration_frames must be an integer >= 1, got {self.registration_frames!r}")
         if not (isinstance(self.n_update, int) and self.n_update >= 1):
             raise ValueError(f"n_update must be an integer >= 1, got {self.n_update!r}")
         unknown = set(self.reward_weights) - {"visibility", "progress", "force", "safety"}

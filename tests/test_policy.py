@@ -65,10 +65,12 @@ def test_episode_with_a_random_move(seed, case, monkeypatch):
     assert g["fine"] < g["registration"] + 0.1, g
     assert not s["safety_stop"] and s["force_max_N"] < res.policy.config.safety_force_n
     # The probe resumed where it stopped, on the phantom: the last frame before the move and
-    # the first after it image the same place of the arm (true poses, phantom frame).
+    # the first after it (a false alarm may leave a sweep without frames between them) image
+    # the same place of the arm (true poses, phantom frame).
     frames, log = res.policy.frames, res.log
-    last = [f for f in frames if f.sweep == 0][-1]
-    first = [f for f in frames if f.sweep == 1][0]
+    moving = log["time"][log["moving"]]
+    last = [f for f in frames if f.time < moving[0]][-1]
+    first = [f for f in frames if f.time > moving[-1]][0]
 
     def in_phantom(f):
         pose = log["phantom"][int(np.argmin(np.abs(log["time"] - f.time)))]

@@ -157,6 +157,18 @@ def test_ct_to_camera_clean_and_noisy(rig):
         assert len(h) >= 3 and h[-1] < h[0]  # recorded per ICP iteration, converging
 
 
+def test_path_planned_from_the_registered_template(rig, ct_home):
+    """Issue 5: the path planned on the template placed by the CT→camera estimate (noisy
+    depth) against the true artery and the true skin normal under each pose."""
+    from russ_sim.planning import plan_trajectory
+
+    rig.place()
+    traj = plan_trajectory(*rx.template_base(ct_home.T_base_ct))
+    err = rx.path_error(traj.positions, traj.rotations[:, :, 2], rig.T_base_phantom())
+    assert err.lateral_mean < 2e-3
+    assert err.normal_max_deg < 3.0 and err.normal_mean_deg < 1.0
+
+
 def test_reregistration_over_seeded_moves(rig, ct_home):
     """10 seeded moves in the paper's range: the mapped artery within 2 mm / 1°, or the
     failure is reported by the result (never a silent wrong answer)."""
@@ -227,3 +239,18 @@ def test_crop_principal_bounds():
     assert 79 <= len(crop_principal(pts, (0.1, 0.9))) <= 81  # the two boundary points sit on the planes
     with pytest.raises(ValueError, match="0 <= lo < hi <= 1"):
         crop_principal(pts, (0.5, 0.2))
+
+
+def test_average_depth_keeps_pixels_valid_in_every_frame():
+    from russ_sim.registration import average_depth
+
+    a = np.full((4, 5), 1.000, np.float32)
+    b = np.full((4, 5), 1.002, np.float32)
+    b[1, 2] = 0.0  # invalid in one frame → invalid in the average
+    avg = average_depth([a, b])
+    assert avg[1, 2] == 0.0 and np.allclose(np.delete(avg.ravel(), 7), 1.001)
+    assert average_depth([a]) is not None and np.array_equal(average_depth([a]), a)
+    with pytest.raises(ValueError, match="one shape"):
+        average_depth([a, np.ones((3, 5), np.float32)])
+    with pytest.raises(ValueError, match="at least one"):
+        average_depth([])

@@ -204,6 +204,15 @@ def _summary(seed, config, env, policy, log, us_gt, sim_time, wall_loop, wall_to
     cents = [policy._centroid(f) for f in policy.frames]
     sweeps = np.array([f.sweep for f in policy.frames])
     gaps = {m: None for m in STITCH_METHODS}
+    # The first move's junction: the last frames taken before it began and the first after
+    # it ended, whichever sweeps they belong to (a false alarm may add an empty sweep).
+    junction = None
+    if applied and policy.frames:
+        times = np.array([f.time for f in policy.frames])
+        tail = np.nonzero(times < applied[0].start_s)[0][-JUNCTION_FRAMES:]
+        head = np.nonzero(times > applied[0].end_s)[0][:JUNCTION_FRAMES]
+        if len(tail) and len(head) and sweeps[head[0]] > sweeps[tail[-1]]:
+            junction = (tail, head)
     centerline_err = None
     if policy.frames and final_line is not None:
         best = "fine" if config.fine_adjustment else "registration"
@@ -213,10 +222,8 @@ def _summary(seed, config, env, policy, log, us_gt, sim_time, wall_loop, wall_to
             if m == best:
                 d = np.linalg.norm(off, axis=1)
                 centerline_err = float(1e3 * np.nanmean(d)) if np.isfinite(d).any() else None
-            if policy.sweep >= 1 and np.any(sweeps == 0) and np.any(sweeps == 1):
-                tail = off[np.nonzero(sweeps == 0)[0][-JUNCTION_FRAMES:]]
-                head = off[np.nonzero(sweeps == 1)[0][:JUNCTION_FRAMES]]
-                g = junction_gap(tail, head)
+            if junction is not None:
+                g = junction_gap(off[junction[0]], off[junction[1]])
                 gaps[m] = None if not np.isfinite(g) else 1e3 * g
     scan = log["phase"] == "scan" if len(t) else np.zeros(0, bool)
     f_scan = log["contact_force"][scan] if scan.any() else np.zeros(1)

@@ -16,8 +16,10 @@ from scipy.spatial.transform import Rotation
 
 from russ_sim.phantom import ArmPhantom
 from russ_sim.registration import (
+    REGISTRATION_FRAMES,
     CameraCloud,
     artery_template,
+    average_depth,
     camera_cloud,
     detect_marker,
     skin_template,
@@ -89,17 +91,20 @@ class Rig:
         return camera_pose(self.model, self.data)
 
     # --- sensing (what the pipeline sees) ---------------------------------------------
-    def cloud(self, mask_fn: Callable[[np.ndarray], np.ndarray] | None = None, clean: bool = False) -> CameraCloud:
-        """P_c from a fresh frame; the arm mask is the ground-truth segmentation (the learned
-        segmenter is not ready), optionally changed by `mask_fn` (dilation, erosion).
-        clean: exact depth (still quantised to 1 mm), else the default noise."""
+    def cloud(self, mask_fn: Callable[[np.ndarray], np.ndarray] | None = None, clean: bool = False,
+              frames: int = REGISTRATION_FRAMES) -> CameraCloud:
+        """P_c from `frames` fresh frames of the still scene, depth averaged as the policy
+        does; the arm mask is the ground-truth segmentation (the learned segmenter is not
+        the subject here), optionally changed by `mask_fn` (dilation, erosion).
+        clean: exact depth (still quantised to 1 mm; one frame), else the default noise."""
         if clean and self._clean_camera is None:
             self._clean_camera = RGBDCamera(self.model, CameraConfig(depth_noise=False))
-        frame = (self._clean_camera if clean else self.camera).capture(self.data, self.rng, segmentation=True)
-        mask = frame.segmentation == SEG_CLASSES["arm"]
+        cam = self._clean_camera if clean else self.camera
+        shots = [cam.capture(self.data, self.rng, segmentation=(k == 0)) for k in range(1 if clean else frames)]
+        mask = shots[0].segmentation == SEG_CLASSES["arm"]
         if mask_fn is not None:
             mask = mask_fn(mask)
-        return camera_cloud(frame.depth, frame.K, mask, self.T_base_camera)
+        return camera_cloud(average_depth([f.depth for f in shots]), shots[0].K, mask, self.T_base_camera)
 
     def marker(self):
         if self._marker_camera is None:

@@ -31,6 +31,7 @@ SETTLE_S = 0.3  # the force must stay near the target this long before the scan 
 SETTLE_TOL_N = 0.5  # |F − F_d| counted as settled (junction frames must be steady, not the landing transient)
 SETTLE_MAX_S = 3.0  # start anyway after this long in contact (logged)
 STILL_S = 1.0  # the arm must look still for this long before re-registration
+ONSET_MARGIN_S = 0.4  # frames this much older than the trigger's onset estimate are dropped too
 FRAME_STEP_M = 0.0005  # tracked frames kept every 0.5 mm of probe travel
 FRAME_STRIDE = 2  # tracked images kept at 0.2 mm per pixel
 MARKER_WAIT_S = 3.0  # longest wait for a full-resolution still to read the marker
@@ -168,6 +169,10 @@ class MotionAwarePolicy:
         self._pending_T_mc = None
         self._resume_pose = None
         self._break_pose = None
+        self._sweep_start = None  # pose the current sweep began at
+        self._depths: list[np.ndarray] = []  # depth frames of this phase, for the registration cloud
+        self._roll_history: list[tuple[float, np.ndarray]] = []  # (time, roll before) of each correction
+        self._now = 0.0
         self._reset_triggers()
 
     def log(self, t: float, kind: str, **detail) -> None:
@@ -181,6 +186,11 @@ class MotionAwarePolicy:
         self.phase = phase
         self._phase_t = t
         self._contact_since = self._settled_since = None  # the descent's settling clocks
+        self._depths = []
+        if phase is Phase.DESCEND:
+            # Eq. 6 compares frames of this scan only: masks from before the robot left and
+            # came back (other occlusion, other light on the arm) are no reference.
+            self._reset_triggers()
         self.log(t, phase.value, **detail)
 
     @property
@@ -206,11 +216,20 @@ class MotionAwarePolicy:
         m = self.segmenter.masks(obs["rgb"]) if hasattr(self.segmenter, "masks") else (self.segmenter(obs["rgb"]), None)
         return m[0], m[1]
 
+    def _collect_depth(self, obs, t) -> bool:
+        """Keep this camera frame's depth; True once the phase holds `registration_frames`
+        (the scene is still in the phases that register: averaging cuts the depth noise)."""
+        if self._new_camera_frame(t):
+            self._depths.append(np.array(obs["depth"], dtype=np.float32))
+            del self._depths[:-self.config.registration_frames]
+        return len(self._depths) >= self.config.registration_frames
+
     def _cloud(self, obs, info):
-        from russ_sim.registration import camera_cloud
+        from russ_sim.registration import average_depth, camera_cloud
 
         arm, _ = self._arm_masks(obs, info)
-        return camera_cloud(obs["depth"], self.K, np.asarray(arm, bool), self.T_base_camera)
+        depth = average_depth(self._depths) if self._depths else obs["depth"]
+        return camera_cloud(depth, self.K, np.asarray(arm, bool), self.T_base_camera)
 
     def _marker(self, still, t):
         """P_ar in {b} from a full-resolution still, None if the marker is not visible."""
@@ -244,6 +263,7 @@ class MotionAwarePolicy:
         tr = type(tr)(tr.positions[keep], rot, tr.normals[keep], tr.arc_length[keep] - tr.arc_length[keep][0])
         self.trajectory = tr
         self.roll = np.zeros(len(self.trajectory.positions))
+        self._roll_history = []
         self.planned_length = float(self.trajectory.arc_length[-1])
 
     def _pose_at(self, s: float) -> tuple[np.ndarray, np.ndarray, int]:
@@ -268,12 +288,26 @@ class MotionAwarePolicy:
         d2 = np.maximum(d, 1e-6) ** 2
         eta = d2[::-1] / d2.sum()  # pose i gets d²_{N_up−i+1}: the nearest the largest share
         lim = np.radians(self.config.max_roll_deg)
+        self._roll_history.append((self._now, self.roll.copy()))
         self.roll[idx] = np.clip(self.roll[idx] + eta * theta, -lim, lim)
+
+    def _revert_corrections_since(self, onset: float, t: float) -> None:
+        """Undo the Eq. 5 corrections read from images taken after `onset`: they saw a
+        moving phantom, and the resumed sweep would carry their roll past the break point."""
+        k = next((i for i, (tc, _) in enumerate(self._roll_history) if tc > onset), None)
+        if k is None:
+            return
+        n = len(self._roll_history) - k
+        self.roll = self._roll_history[k][1]
+        del self._roll_history[k:]
+        self.corrections -= n
+        self.log(t, "corrections_reverted", count=n, since=float(onset))
 
     # --- the state machine -----------------------------------------------------------
 
     def act(self, obs: dict, info: dict | None = None) -> np.ndarray:
         t = float(obs["time"][0])
+        self._now = t
         pose = obs["probe_pose"]
         p_now, R_now = pose[:3], quat_to_mat(pose[3:])
         if self._home is None:
@@ -285,7 +319,7 @@ class MotionAwarePolicy:
 
         still = None if info is None else info.get("camera_still")
         if ph is Phase.REGISTER:
-            if self.T_base_ct is None and self._new_camera_frame(t) and t > 0.1:
+            if self.T_base_ct is None and t > 0.1 and self._collect_depth(obs, t) and self._new_camera_frame(t):
                 self._register_initial(obs, info, t)
             elif self.T_base_ct is not None and still is not None:
                 self.marker_before = self._marker(still, t)
@@ -299,6 +333,9 @@ class MotionAwarePolicy:
             if arrived:
                 self._enter(SEGMENT_NEXT[ph], t)
         elif ph is Phase.DESCEND:
+            if self._new_camera_frame(t):  # prime Eq. 6's history before the scan starts
+                arm, robot = self._arm_masks(obs, info)
+                (self._trigger_global if self._whole_mask_only else self.trigger).update_masks(np.asarray(arm, bool), robot)
             p0, R0 = self._start_pose()
             self._target = (p0, R0, c.scan_force_n)
             if force_est <= CONTACT_N:
@@ -317,6 +354,7 @@ class MotionAwarePolicy:
                 self._enter(Phase.SCAN, t, s=self.s, sweep=self.sweep)
                 self._scan_t0 = t
                 self._s0 = self.s
+                self._sweep_start = make_transform(R0, p0)  # the break pose if no frame of this sweep survives
         elif ph is Phase.SCAN:
             self._scan_step(obs, info, t, p_now, R_now)
         elif ph is Phase.STOPPED:
@@ -351,7 +389,7 @@ class MotionAwarePolicy:
                 if self._still_since is not None and t - self._still_since >= STILL_S:
                     self._enter(Phase.REREGISTER, t)
         elif ph is Phase.REREGISTER:
-            if self._pending_T_mc is None and self._new_camera_frame(t):
+            if self._pending_T_mc is None and self._collect_depth(obs, t) and self._new_camera_frame(t):
                 self._reregister(obs, info, t)
             elif self._pending_T_mc is not None and (still is not None or t - self._phase_t > MARKER_WAIT_S):
                 self._decide_resume(t, None if still is None else self._marker(still, t))
@@ -448,14 +486,19 @@ class MotionAwarePolicy:
                 # The arm began to move up to (lag + consecutive) camera frames earlier: the
                 # frames since then image a moving phantom. Drop them; the break point is
                 # where the last good frame was taken.
-                onset = t - (c.dice_lag_frames + self._trigger_config.consecutive) * c.camera_every * self.dt
+                # A smooth move starts slowly and lowers C_d only gradually: detection came up to
+                # 0.66 s after the move began (stitching sweep, fast preset), so frames go back a
+                # margin further; the resumed sweep rescans them from the break point.
+                onset = (t - (c.dice_lag_frames + self._trigger_config.consecutive) * c.camera_every * self.dt
+                         - ONSET_MARGIN_S)
+                self._revert_corrections_since(onset, t)
                 while self.frames and self.frames[-1].sweep == self.sweep and self.frames[-1].time > onset:
                     self.frames.pop()
                     self.frame_s.pop()
                 same = bool(self.frames) and self.frames[-1].sweep == self.sweep
-                self._break_s = self.frame_s[-1] if same else self.s
+                self._break_s = self.frame_s[-1] if same else self._s0
                 # the pose the last good frame was taken at: where the scan picks up again
-                self._break_pose = self.frames[-1].T_base_probe.copy() if same else make_transform(R_now, p_now)
+                self._break_pose = self.frames[-1].T_base_probe.copy() if same else self._sweep_start.copy()
                 self.log(t, "motion_detected", dice=float(check.dice), s=self.s, break_s=self._break_s)
                 self._target = (p_now.copy(), R_now.copy(), 0.0)
                 self._enter(Phase.STOPPED, t)

@@ -14,6 +14,8 @@ from russ_sim.registration.clouds import (
     CameraCloudConfig,
     TemplateCloud,
     artery_template,
+    REGISTRATION_FRAMES,
+    average_depth,
     camera_cloud,
     skin_template,
 )
@@ -47,6 +49,8 @@ __all__ = [
     "artery_template",
     "calibrate",
     "calibrate_in_twin",
+    "REGISTRATION_FRAMES",
+    "average_depth",
     "camera_cloud",
     "chessboard_spec",
     "crop_principal",
