@@ -237,6 +237,13 @@ def cmd_bench(args: argparse.Namespace) -> int:
     if rep["episode"] is not None:
         e = rep["episode"]
         print(f"  {'episode_real_time_factor':<{width}}  {e['real_time_factor']:9.2f} x  ({e['task']}, first {e['sim_s']:.0f} sim s)")
+    b = rep["scan_budget"]
+    print(f"  CPU s per simulated s while scanning ({b['task']}: camera {b['rates_hz']['camera']:.0f} Hz, "
+          f"B-mode {b['rates_hz']['ultrasound']:.0f} Hz, control {b['rates_hz']['control']:.0f} Hz):")
+    for k, v in b["cpu_s_per_sim_s"].items():
+        print(f"    {k:<22} {v:6.3f}")
+    print(f"    {'total':<22} {b['total_cpu_s_per_sim_s']:6.3f}  -> real-time factor at most "
+          f"{b['rtf_bound_one_core']:.2f}x on one core, {b['rtf_bound_all_cores']:.2f}x on {b['cores']} perfectly split")
     print(f"  wrote {args.out}")
     return 0
 

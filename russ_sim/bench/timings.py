@@ -100,6 +100,31 @@ def episode_real_time_factor(task: str = "motion_aware_scan", sim_s: float = 20.
     return {"task": task, "sim_s": s["sim_time_s"], "real_time_factor": s["real_time_factor"]}
 
 
+def rate_budget(timings: dict, task: str = "motion_aware_scan") -> dict:
+    """CPU seconds each component costs per simulated second at the task's rates (the
+    component medians × how often the scan runs them), and the real-time factor they
+    allow on one core and, perfectly split, on all cores. What the ≥ 1× goal is up against."""
+    from russ_sim.config import load_task
+    from russ_sim.policy.motion_aware import FRAME_STEP_M
+
+    c = load_task(task)
+    cam_hz, us_hz = c.control_hz / c.camera_every, c.control_hz / c.ultrasound_every
+    per_s = {
+        "physics_and_control": c.control_hz * timings["env_step_no_render_ms"],
+        "camera_rgbd": cam_hz * timings["camera_rgbd_512x384_ms"],
+        "bmode": us_hz * timings["bmode_ms"],
+        "arm_segmentation": cam_hz * timings["arm_segmentation_ms"],  # Eq. 6 on every frame while scanning
+        "vessel_segmentation": c.scan_speed_m_s / FRAME_STEP_M * timings["vessel_segmentation_ms"],  # each tracked frame
+        "confidence_map": timings["confidence_fast_ms"] / c.confidence_every_s,
+    }
+    per_s = {k: v / 1e3 for k, v in per_s.items()}
+    total = sum(per_s.values())
+    cores = os.cpu_count() or 1
+    return {"task": task, "rates_hz": {"control": c.control_hz, "camera": cam_hz, "ultrasound": us_hz},
+            "cpu_s_per_sim_s": per_s, "total_cpu_s_per_sim_s": total,
+            "rtf_bound_one_core": 1.0 / total, "rtf_bound_all_cores": cores / total, "cores": cores}
+
+
 def _quat_to_mat(q):
     from russ_sim.transforms import quat_to_mat as _mat
 
@@ -114,6 +139,7 @@ def write_bench(path: Path, repeats: int = 10, episode_s: float = 20.0) -> dict:
     report = {
         "timings_ms_median": t,
         "episode": episode_real_time_factor(sim_s=episode_s) if episode_s > 0 else None,
+        "scan_budget": rate_budget(t),
         "settings": {"repeats": repeats, "torch_threads": 1, "camera": "512x384", "bmode": "375x550",
                      "confidence_tol": __import__("russ_sim.sensors.confidence", fromlist=["TOL"]).TOL},
         "machine": {"cpu_count": os.cpu_count(), "platform": platform.platform(), "python": platform.python_version(),

@@ -51,7 +51,12 @@ def detect_marker(rgb: np.ndarray, depth: np.ndarray, K: np.ndarray, T_base_came
     if depth.shape != rgb.shape[:2]:
         raise ValueError(f"depth {depth.shape} must match the colour image {rgb.shape[:2]} (registered)")
     dictionary, marker_id, size = _marker_spec()
-    detector = cv2.aruco.ArucoDetector(cv2.aruco.getPredefinedDictionary(dictionary), cv2.aruco.DetectorParameters())
+    params = cv2.aruco.DetectorParameters()
+    # Corners refined on the marker's contour: the marker centre in {b} was 0.67 mm from the
+    # true one on average without refinement, 0.42 mm with CORNER_REFINE_SUBPIX and 0.22 mm
+    # with this (seven poses of the 1536×1152 still, measured on the twin).
+    params.cornerRefinementMethod = cv2.aruco.CORNER_REFINE_CONTOUR
+    detector = cv2.aruco.ArucoDetector(cv2.aruco.getPredefinedDictionary(dictionary), params)
     corners, ids, _ = detector.detectMarkers(cv2.cvtColor(rgb, cv2.COLOR_RGB2GRAY))
     ids = np.asarray(ids).ravel() if ids is not None else np.zeros(0, int)
     if marker_id not in ids:
