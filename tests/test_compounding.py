@@ -100,3 +100,28 @@ def test_fine_adjustment_removes_the_in_plane_junction_gap():
 def test_compound_refuses_empty_input():
     with pytest.raises(ValueError, match="at least one"):
         compound([], np.eye(4))
+
+
+def test_strided_vessel_mask_matches_the_full_mask_thinned():
+    """The tracked frames' mask (logits sampled at block centres) against the full-resolution
+    mask thinned the old way: same blob, centroid within the half-pixel the sampling moved,
+    and on the true lumen."""
+    from russ_sim.compounding.frames import vessel_centroid_px
+    from russ_sim.perception import load_vessel_segmenter
+    from russ_sim.training.bmode_sweeps import BModeSweepRenderer
+
+    seg = load_vessel_segmenter()
+    frames = [f for f in BModeSweepRenderer(((21, 60.0),)).sweep(np.random.default_rng(31), 4)
+              if f.vessel_mask.sum() >= 200]
+    assert frames
+    for f in frames:
+        thin = np.asarray(seg(f.image), bool)[::2, ::2]
+        strided = seg.mask(f.image, 2)
+        assert strided.shape == thin.shape == (275, 188)
+        inter = np.logical_and(thin, strided).sum()
+        assert 2 * inter / (thin.sum() + strided.sum()) > 0.95
+        c_new, c_true = vessel_centroid_px(strided, 2), vessel_centroid_px(f.vessel_mask, 1)
+        assert np.abs(c_new - vessel_centroid_px(thin, 2)).max() < 1.5
+        assert np.hypot(*(c_new - c_true)) < 5.0  # 0.5 mm
+    with pytest.raises(ValueError, match="stride"):
+        seg.mask(frames[0].image, 0)

@@ -82,6 +82,29 @@ class VesselSegmenter:
     def __call__(self, image: np.ndarray) -> np.ndarray:
         return largest_blob((self.logits(image) > 0).numpy())
 
+    @torch.inference_mode()
+    def mask(self, image: np.ndarray, stride: int = 1) -> np.ndarray:
+        """The vessel mask on every `stride`-th pixel, sampled at the centre of each
+        stride × stride block (row r ↔ image row stride·r + (stride − 1)/2), the way
+        tracked frames keep it: the logits are interpolated only there, not at full size
+        and then thinned (a third of a frame's segmentation time on the twin)."""
+        image = check_bmode(image)
+        if not (isinstance(stride, (int, np.integer)) and stride >= 1):
+            raise ValueError(f"stride must be an integer >= 1, got {stride!r}")
+        if stride == 1:
+            return self(image)
+        H, W = image.shape
+        out = self.model(bmode_tensor(bmode_input(image, self.input_size)[None]))
+        rows = np.arange(0, H, stride) + (stride - 1) / 2
+        cols = np.arange(0, W, stride) + (stride - 1) / 2
+        # grid_sample's normalised coordinates with align_corners=False: the same bilinear
+        # mapping as interpolate(size=image.shape) at those pixels
+        gy = torch.from_numpy((2 * rows + 1) / H - 1).float()
+        gx = torch.from_numpy((2 * cols + 1) / W - 1).float()
+        grid = torch.stack(torch.meshgrid(gy, gx, indexing="ij")[::-1], dim=-1)[None]
+        z = torch.nn.functional.grid_sample(out, grid, mode="bilinear", padding_mode="border", align_corners=False)
+        return largest_blob((z[0, 0] > 0).numpy())
+
 
 def load_vessel_segmenter(weights: str | Path | None = None) -> VesselSegmenter:
     """The shipped B-mode vessel U-Net (or the checkpoint at `weights`)."""

@@ -516,7 +516,10 @@ class MotionAwarePolicy:
         img = obs["bmode"]
         vessel = None
         if self.vessel_segmenter is not None:
-            vessel = np.asarray(self.vessel_segmenter(img), bool)[::FRAME_STRIDE, ::FRAME_STRIDE]
+            if hasattr(self.vessel_segmenter, "mask"):  # the shipped net: logits only where kept
+                vessel = self.vessel_segmenter.mask(img, FRAME_STRIDE)
+            else:
+                vessel = np.asarray(self.vessel_segmenter(img), bool)[::FRAME_STRIDE, ::FRAME_STRIDE]
         self.frames.append(TrackedFrame(t, img[::FRAME_STRIDE, ::FRAME_STRIDE].copy(), vessel,
                                         make_transform(R_now, p_now), self.sweep, FRAME_STRIDE))
         self.frame_s.append(self.s)
