@@ -158,9 +158,14 @@ def test_multigrid_solves_a_homogeneous_anisotropic_image_in_a_few_iterations():
 
 
 @pytest.mark.slow
-def test_fast_default_meets_the_accuracy_goal_on_a_twin_frame():
+@pytest.mark.parametrize("x_arm, dy, tilt, force", [
+    (-0.12, 0.0, 0.0, 5.0),  # the benchmark's frame: pressed above the artery
+    (-0.161, 0.008, -0.144, 1.44),  # tilted, lightly pressed: 56 % of the scanlines coupled
+    (-0.163, 0.010, 0.0, 7.82),  # a shadow edge along a diagonal (the old scheme's worst)
+])
+def test_fast_default_meets_the_accuracy_goal_on_twin_frames(x_arm, dy, tilt, force):
     # The default stopping residual was chosen on the error against the exact map (the
-    # residual understates the speckle's near-null modes): hold it on a real twin frame.
+    # residual understates the speckle's near-null modes): hold it on real twin frames.
     import warnings
 
     import mujoco
@@ -175,8 +180,14 @@ def test_fast_default_meets_the_accuracy_goal_on_a_twin_frame():
     reset_to_home(model, data)
     R, p = phantom_pose(model, data)
     ph = ArmPhantom()
-    centre = ph.artery_centerline(np.array([-0.12]))[0]
-    approach(ControlLoop(model, data), skin_point(ph, R, p, -0.12, centre[1]), probe_down_quat(R), 5.0)
+    centre = ph.artery_centerline(np.array([x_arm]))[0]
+    quat = probe_down_quat(R)
+    if tilt:  # about the probe's own x axis (along the arm): one side of the face lifts
+        Rp = np.empty(9)
+        mujoco.mju_quat2Mat(Rp, quat)
+        c, s = np.cos(tilt), np.sin(tilt)
+        mujoco.mju_mat2Quat(quat, (Rp.reshape(3, 3) @ np.array([[1, 0, 0], [0, c, -s], [0, s, c]])).ravel())
+    approach(ControlLoop(model, data), skin_point(ph, R, p, x_arm, centre[1] + dy), quat, force)
     image = UltrasoundProbe(model).render(data).image
     assert image.shape == (550, 375)
     with warnings.catch_warnings():
@@ -289,3 +300,138 @@ def test_backward_sweep_with_just_in_time_prolongation(W, add):
     x = x0.copy() if add else np.full(C.shape, np.nan)  # without add, x need not be set
     mg.relax_strips_corrected(C, S, E, SE, NE, cp, inv, f, b, x, xc, pw, pe, add, y0, y1)
     assert np.allclose(x, ref, rtol=1e-12, atol=1e-12)
+
+
+@pytest.mark.parametrize("W, add", [(10, True), (11, True), (10, False), (11, False)])
+def test_forward_sweep_with_just_in_time_prolongation(W, add):
+    # relax_strips_corrected_forward must equal the plain sequence: x (+)= P xc, forward sweep.
+    from russ_sim.sensors import _confidence_mg as mg
+
+    C, S, E, SE, NE, _ = _random_stencil(15, W, seed=12)
+    rng = np.random.default_rng(7)
+    b = rng.normal(size=C.shape)
+    h = mg.Hierarchy(C, S, E, SE, NE)
+    L = h.ws.lists
+    cp, inv, f, pw, pe = L["cp"][0], L["inv"][0], L["f"][0], L["pw"][0], L["pe"][0]
+    xc = rng.normal(size=((W + 1) // 2, C.shape[1]))
+    x0 = rng.normal(size=C.shape) if add else np.zeros(C.shape)
+    y0, y1 = np.empty(C.shape[1]), np.empty(C.shape[1])
+    ref = x0.copy()
+    mg._prolong_add(xc, pw, pe, ref)
+    mg.relax_strips(C, S, E, SE, NE, cp, inv, f, b, ref, False, y0, y1)
+    x = x0.copy() if add else np.full(C.shape, np.nan)  # without add, x need not be set
+    mg.relax_strips_corrected_forward(C, S, E, SE, NE, cp, inv, f, b, x, xc, add, y0, y1)
+    assert np.allclose(x, ref, rtol=1e-12, atol=1e-12)
+
+
+def _cluster_stencil(H=40, W=31, seed=0):
+    # Sparse strong edges (below percolation) among ε ones: many clusters at both levels.
+    from russ_sim.sensors import _confidence_mg as mg
+
+    rng = np.random.default_rng(seed)
+    weights = []
+    for shape in [(H - 1, W), (H, W - 1), (H - 1, W - 1), (H - 1, W - 1)]:
+        u = rng.uniform(size=shape)
+        strong = np.exp(-rng.uniform(0.0, 6.0, shape))  # ≥ 2.5e-3: level 0
+        middle = rng.uniform(5e-4, 2e-3, shape)  # level 1 only
+        weights.append(np.where(u < 0.12, strong, np.where(u < 0.22, middle, 0.0)) + 1e-5)
+    return mg.fine_stencil(*weights)
+
+
+def _setup_clusters(h, max_size):
+    from russ_sim.sensors import _confidence_mg as mg
+
+    ws = h.ws
+    ws.n_clusters = mg.cluster_setup(*h.levels[0], *mg.CLUSTER_THRESHOLDS, max_size, ws.run, ws.start, ws.ibuf,
+                                     ws.par0, ws.par1, ws.length, ws.size, ws.lab_run, ws.lab0, ws.lab1, ws.invd0,
+                                     ws.invd1, ws.g0, ws.parent0)
+    return ws.n_clusters
+
+
+def _sparse(C, S, E, SE, NE):
+    import scipy.sparse as sp
+
+    return sp.csr_matrix(_dense(C, S, E, SE, NE))
+
+
+@pytest.mark.parametrize("max_size", [2000, 6])
+def test_clusters_are_the_connected_sets_of_strong_edges(max_size):
+    from scipy.sparse.csgraph import connected_components
+
+    from russ_sim.sensors import _confidence_mg as mg
+
+    C, S, E, SE, NE, _ = _cluster_stencil()
+    h = mg.Hierarchy(C, S, E, SE, NE)
+    ws = h.ws
+    n0, n1 = _setup_clusters(h, max_size)
+    A = _sparse(C, S, E, SE, NE)
+    N = A.shape[0]
+    assert n0 > 20 and n1 > 20
+    labs, spaces = [], []
+    for q, (t, count) in enumerate(zip(mg.CLUSTER_THRESHOLDS, (n0, n1))):
+        G = A.copy()
+        G.setdiag(0)
+        G.data = np.where(-G.data >= t, 1.0, 0.0)
+        G.eliminate_zeros()
+        _, comp = connected_components(G, directed=False)
+        sizes = np.bincount(comp)
+        kept = (sizes[comp] >= 2) & (sizes[comp] <= max_size)
+        lab = (ws.lab0, ws.lab1)[q][:N]
+        assert np.array_equal(lab >= 0, kept)
+        # the same partition: one label per kept component, labels 0 … count−1
+        pairs = np.unique(np.stack([comp[kept], lab[kept]]), axis=1)
+        assert pairs.shape[1] == len(np.unique(comp[kept])) == count
+        assert np.array_equal(np.unique(lab[kept]), np.arange(count))
+        Z = np.zeros((N, count))
+        Z[np.nonzero(kept)[0], lab[kept]] = 1.0
+        d = np.einsum("ik,ik->k", Z, A @ Z)  # 1_kᵀ A 1_k
+        assert np.allclose((ws.invd0, ws.invd1)[q][:count] * d, 1.0, rtol=1e-10)
+        labs.append(lab)
+        spaces.append(Z)
+    # nested: a level-0 cluster lies in one level-1 cluster K (parent0) or in none kept
+    # (−1: its level-1 set is too large), and g0 = 1_Kᵀ A 1_k
+    coupling = spaces[1].T @ (A @ spaces[0])
+    for k in range(n0):
+        members = labs[1][labs[0] == k]
+        assert np.all(members == members[0]) and ws.parent0[k] == members[0]
+        if members[0] >= 0:
+            assert np.isclose(ws.g0[k], coupling[members[0], k], rtol=1e-9, atol=1e-15)
+    if max_size == 6:
+        assert np.any(ws.parent0[:n0] < 0)
+
+
+@pytest.mark.parametrize("max_size", [2000, 6])
+def test_cluster_correction_shifts_each_cluster_by_its_optimal_constant(max_size):
+    # cluster_correct takes the residual from the sweep's bookkeeping, not from the
+    # operator: compare with the explicit recipe — level 0: δ_k = 1_kᵀ ρ / 1_kᵀ A 1_k,
+    # ρ = r − A z; level 1: the same, less what the level-0 shifts inside each level-1
+    # cluster K do to its residual (1_Kᵀ A 1_k δ_k) — and the products returned.
+    from russ_sim.sensors import _confidence_mg as mg
+
+    for W in (31, 30):  # the last column alone, or in a strip
+        C, S, E, SE, NE, _ = _cluster_stencil(W=W, seed=W)
+        h = mg.Hierarchy(C, S, E, SE, NE)
+        n0, n1 = _setup_clusters(h, max_size)
+        ws = h.ws
+        A = _sparse(C, S, E, SE, NE)
+        m, n = C.shape
+        N = m * n
+        rng = np.random.default_rng(8)
+        r, u = rng.normal(size=C.shape), rng.normal(size=C.shape)
+        z = np.empty_like(r)
+        h.k_cycle_into(r, z)
+        rho = r.ravel() - A @ z.ravel()
+        lab0, lab1, parent0 = ws.lab0[:N], ws.lab1[:N], ws.parent0[:n0]
+        d0 = np.bincount(lab0[lab0 >= 0], rho[lab0 >= 0], n0) * ws.invd0[:n0]
+        inside = parent0 >= 0
+        rho1 = np.bincount(lab1[lab1 >= 0], rho[lab1 >= 0], n1)
+        rho1 -= np.bincount(parent0[inside], (ws.g0[:n0] * d0)[inside], n1)
+        d1 = rho1 * ws.invd1[:n1]
+        ref = z.ravel().copy()
+        ref[lab0 >= 0] += d0[lab0[lab0 >= 0]]
+        ref[lab1 >= 0] += d1[lab1[lab1 >= 0]]
+        ref = ref.reshape(m, n)
+        assert np.abs(ref - z).max() > 1e-3 * np.abs(z).max()  # a real correction
+        zu, zr = h.correct_clusters(z, u, r)
+        assert np.abs(z - ref).max() < 1e-9 * np.abs(ref).max()
+        assert np.isclose(zu, np.sum(ref * u)) and np.isclose(zr, np.sum(ref * r))

@@ -10,26 +10,45 @@ below (Dendy's black-box idea, coarsened in x only) is O(N) in setup and cycle.
   * smoother: block Gauss–Seidel over two-column strips (0,1), (2,3), …, each strip's
     2-wide vertical chain solved exactly (block Thomas): the column solve handles any
     vertical anisotropy, and solving pairs of columns jointly relaxes the speckle islands
-    that straddle two columns — the near-null modes that dominate the iteration count
-    (measured on twin frames, CG iterations to 1e-6: single-column zebra lines 27, strips
-    23 at the same cost per cycle);
+    that straddle two columns (measured on twin frames, CG iterations to 1e-6:
+    single-column zebra lines 27, strips 23 at the same cost per cycle);
   * coarsening: every second column, down to one column (solved exactly);
   * interpolation: operator-dependent, by solving each odd column's chain (Schaffer);
   * coarse operators: Galerkin, Pᵀ A P, which keeps a 9-point stencil on every level;
   * the V-cycle is symmetric (forward strips before, backward after), so it
     preconditions conjugate gradients;
-  * the K-cycle used by the fast path (Hierarchy.k_cycle_into) replaces the coarse solve
-    on level 2 by two flexible CG steps preconditioned by the cycle from level 2: the
-    coarse levels lose accuracy at every semicoarsening (measured on twin frames, CG
-    iterations to the error goal with an exact solve at level 1, 2, 3, 4: 7, 8, 10, 13;
-    the V-cycle 14), which the inner steps largely recover. Its cycles are V(0,1): no
-    pre-smoothing, one backward sweep after the correction. Measured on four twin frames
-    at equal error vs the exact map: V(1,1) K-cycle 10 iterations at tol 1e-5 (mean
-    ≤ 0.0009 / max ≤ 0.031), V(0,1) 9 at 5e-6 (≤ 0.0034 / 0.033) for 2/3 of the cost per
-    cycle, same-run 116–126 vs 183–207 ms. K on levels 1 or 2+3 instead was no faster.
-    Flexible CG outside, as this cycle is neither symmetric nor linear. Its asymptotic
-    rate is worse (a 120×90 speckle image: 18 iterations to 1e-6, 114 to 1e-8), so below
-    a tolerance of 1e-6 the fast path uses V(1,1) cycles (symmetric smoothing) instead.
+  * the K-cycle used by the fast path (Hierarchy.k_cycle_into) replaces the coarse solves
+    on levels 1 and 2 by two flexible CG steps each, preconditioned by the cycle from
+    that level (K_LEVELS): the coarse levels lose accuracy at every semicoarsening
+    (measured: CG iterations to the error goal with an exact solve at level 1, 2, 3, 4:
+    7, 8, 10, 13; the V-cycle 14), which the inner steps recover. Its cycles are V(0,1):
+    no pre-smoothing, one FORWARD strip sweep after the correction (fewer iterations than
+    the backward one, and in forward order the only corrected values a strip reads are at
+    coarse points, so no interpolation pass: relax_strips_corrected_forward). Flexible CG
+    outside, as this cycle is neither symmetric nor linear. Below a tolerance of 1e-6 the
+    fast path uses symmetric V(1,1) cycles instead (better asymptotic rate);
+  * cluster corrections after each cycle (cluster_setup, cluster_correct): the error
+    that outlives the cycle sits on clusters of pixels tied to each other by edges of
+    weight ≥ 5e-4 … 2e-3 and to the rest by ε-weight ones — speckle islands across a
+    strip boundary, one-pixel "wires" along the diagonal edge of a shadow — whose
+    constant is a near-null mode the row-preserving interpolation cannot represent. Each
+    such cluster's constant is shifted by its energy-optimal amount: an aggregation
+    coarse space of the clusters (2 … 2000 nodes) at two nested thresholds, solved by
+    their diagonals (measured, all clusters' exact Galerkin solve: the same iterations).
+
+Measured on 84 twin B-mode frames (550×375; probe pressed at random points along and
+across the arm, 1–8 N, tilted up to ±0.25 rad, i.e. partly uncoupled with shadows),
+against the exact map, worst frame: the previous scheme (K-cycle on level 2 only, backward
+sweeps, no clusters; tol 4e-6) took 7–12 iterations and missed the accuracy goal (max
+< 0.05) on 4 frames (max 0.062); this one takes 4–5 iterations at tol 1e-5, mean ≤ 0.0042
+/ max ≤ 0.034. Iterations to max < 0.035 and mean < 0.007 on the worst of 40 frames: the
+K-cycle on levels 1+2 4, on level 2 alone 7, at 1.6× the cost per cycle; without the
+clusters more than 8, with one threshold level 6. Not kept: K on levels 1+3, 1+4, 1+2+3
+(no faster: more iterations, or one fewer at more per cycle), zebra strip order (same count as
+forward, and an interpolation pass), an offset strip pairing (1, 2), (3, 4), … as an
+extra sweep (one fewer iteration on a few frames, for a sweep per cycle), a full-multigrid
+start (at best one fewer iteration, for about a cycle's work more), relative strength
+thresholds for the clusters (no gain), two strips solved interleaved (no gain).
 """
 
 from __future__ import annotations
@@ -38,7 +57,9 @@ import numpy as np
 from numba import njit
 from numba.typed import List
 
-K_LEVELS = (2,)  # levels whose problem is solved by two flexible CG steps (K-cycle)
+K_LEVELS = (1, 2)  # levels whose problem is solved by two flexible CG steps (K-cycle)
+CLUSTER_THRESHOLDS = (2e-3, 5e-4)  # edge weights that tie a cluster, level 0 and 1 (cluster_setup)
+CLUSTER_MAX_SIZE = 2000  # nodes; larger clusters are the tissue itself, which the hierarchy handles
 
 
 @njit(cache=True)
@@ -200,94 +221,162 @@ def line_factor(C, S, c, cp, inv):
         cp[r] = -S[c, r] * inv[r]
 
 
+STRIP_RECORD = 11  # coefficients per block row of strip_factor_into
+
+
 @njit(cache=True, error_model="numpy")  # no zero-division checks in the loop
 def strip_factor_into(C, S, E, SE, NE, f):
     """Block-Thomas factors of the two-column strips (c, c+1), c = 0, 2, 4, …, as
-    f[c // 2, r, 0:7] (one contiguous record per block row).
+    f[c // 2, 0:11, r] (per strip, eleven rows of coefficients).
 
     Unknowns per row u_r = (x[c, r], x[c+1, r]); D_r = [[C_c, −E], [−E, C_c+1]],
     L_r (to u_{r−1}) = [[−S_c, −NE_c], [−SE_c, −S_c+1]] (at r−1 / r), U_r = L_{r+1}ᵀ.
-    Stores Dp_r⁻¹ (symmetric: a00, a01, a11) and G_r = Dp_r⁻¹ U_r (g00 … g11)."""
+    Stores Dp_r⁻¹ (symmetric: a00, a01, a11), M_r = −Dp_r⁻¹ L_r (m00 … m11) and
+    G_r = Dp_r⁻¹ U_r (g00 … g11); with M_r stored, the solve's forward recurrence
+    y_r = Dp_r⁻¹ s_r + M_r y_{r−1} is two multiply-adds deep per row instead of four.
+    Two strips per pass: each strip's recurrence (a division per row) is latency-bound,
+    and two independent ones interleave (measured: 0.85–0.95× the time of one at a time,
+    which the eleven-row layout that the solve wants costs back against the previous
+    seven-entry records)."""
     m, n = C.shape
-    for j in range(m // 2):
-        c = 2 * j
-        g00 = g01 = g10 = g11 = 0.0
+    nb = m // 2
+    for j0 in range(0, nb, 2):
+        cnt = min(2, nb - j0)
+        ga00 = ga01 = ga10 = ga11 = 0.0  # G of the previous row, strip j0 and j0 + 1
+        gb00 = gb01 = gb10 = gb11 = 0.0
         for r in range(n):
-            d00 = C[c, r]
-            d01 = -E[c, r]
-            d11 = C[c + 1, r]
-            if r > 0:
-                l00 = -S[c, r - 1]
-                l01 = -NE[c, r]
-                l10 = -SE[c, r - 1]
-                l11 = -S[c + 1, r - 1]
-                d00 -= l00 * g00 + l01 * g10
-                d01 -= l00 * g01 + l01 * g11
-                d11 -= l10 * g01 + l11 * g11
-            inv_det = 1.0 / (d00 * d11 - d01 * d01)
-            a00 = d11 * inv_det
-            a01 = -d01 * inv_det
-            a11 = d00 * inv_det
-            f[j, r, 0] = a00
-            f[j, r, 1] = a01
-            f[j, r, 2] = a11
-            if r < n - 1:
-                u00 = -S[c, r]
-                u01 = -SE[c, r]
-                u10 = -NE[c, r + 1]
-                u11 = -S[c + 1, r]
-                g00 = a00 * u00 + a01 * u10
-                g01 = a00 * u01 + a01 * u11
-                g10 = a01 * u00 + a11 * u10
-                g11 = a01 * u01 + a11 * u11
-            else:
+            for q in range(cnt):
+                j = j0 + q
+                c = 2 * j
+                g00 = ga00 if q == 0 else gb00
+                g01 = ga01 if q == 0 else gb01
+                g10 = ga10 if q == 0 else gb10
+                g11 = ga11 if q == 0 else gb11
+                d00 = C[c, r]
+                d01 = -E[c, r]
+                d11 = C[c + 1, r]
+                l00 = l01 = l10 = l11 = 0.0
+                if r > 0:
+                    l00 = -S[c, r - 1]
+                    l01 = -NE[c, r]
+                    l10 = -SE[c, r - 1]
+                    l11 = -S[c + 1, r - 1]
+                    d00 -= l00 * g00 + l01 * g10
+                    d01 -= l00 * g01 + l01 * g11
+                    d11 -= l10 * g01 + l11 * g11
+                inv_det = 1.0 / (d00 * d11 - d01 * d01)
+                a00 = d11 * inv_det
+                a01 = -d01 * inv_det
+                a11 = d00 * inv_det
+                f[j, 0, r] = a00
+                f[j, 1, r] = a01
+                f[j, 2, r] = a11
+                f[j, 3, r] = -(a00 * l00 + a01 * l10)
+                f[j, 4, r] = -(a00 * l01 + a01 * l11)
+                f[j, 5, r] = -(a01 * l00 + a11 * l10)
+                f[j, 6, r] = -(a01 * l01 + a11 * l11)
                 g00 = g01 = g10 = g11 = 0.0
-            f[j, r, 3] = g00
-            f[j, r, 4] = g01
-            f[j, r, 5] = g10
-            f[j, r, 6] = g11
+                if r < n - 1:
+                    u00 = -S[c, r]
+                    u01 = -SE[c, r]
+                    u10 = -NE[c, r + 1]
+                    u11 = -S[c + 1, r]
+                    g00 = a00 * u00 + a01 * u10
+                    g01 = a00 * u01 + a01 * u11
+                    g10 = a01 * u00 + a11 * u10
+                    g11 = a01 * u01 + a11 * u11
+                f[j, 7, r] = g00
+                f[j, 8, r] = g01
+                f[j, 9, r] = g10
+                f[j, 10, r] = g11
+                if q == 0:
+                    ga00, ga01, ga10, ga11 = g00, g01, g10, g11
+                else:
+                    gb00, gb01, gb10, gb11 = g00, g01, g10, g11
 
 
 def strip_factor(C, S, E, SE, NE):
-    f = np.empty((max(C.shape[0] // 2, 1), C.shape[1], 7))
+    f = np.empty((max(C.shape[0] // 2, 1), STRIP_RECORD, C.shape[1]))
     strip_factor_into(C, S, E, SE, NE, f)
     return f
 
 
-@njit(cache=True)
+@njit(cache=True, fastmath={"contract"})  # fused multiply-adds
 def _relax_strip(C, S, E, SE, NE, f, b, x, c, y0, y1, fresh=False):
     """Exact joint solve of columns c and c+1 (c even) with columns c−1 and c+2 held
-    (fresh: column c+2 is taken as 0 and not read)."""
+    (fresh: column c+2 is taken as 0 and not read).
+
+    In three passes: s = b + the held neighbours' couplings and t = Dp⁻¹ s for all rows
+    (independent rows: vectorised), then the forward recurrence y_r = t_r + M_r y_{r−1}
+    and the back substitution, which carry the previous row in registers (both are
+    latency-bound; a store-to-load round trip per row would lengthen them). Measured:
+    0.85× the time of one fused pass."""
     m, n = C.shape
     j = c // 2
+    fj = f[j]
+    b0 = b[c]
+    b1 = b[c + 1]
     for r in range(n):
-        s0 = b[c, r]
-        if c > 0:
-            s0 += E[c - 1, r] * x[c - 1, r]
-            if r > 0:
-                s0 += SE[c - 1, r - 1] * x[c - 1, r - 1]
-            if r < n - 1:
-                s0 += NE[c - 1, r + 1] * x[c - 1, r + 1]
-        s1 = b[c + 1, r]
-        if c + 2 < m and not fresh:
-            s1 += E[c + 1, r] * x[c + 2, r]
-            if r < n - 1:
-                s1 += SE[c + 1, r] * x[c + 2, r + 1]
-            if r > 0:
-                s1 += NE[c + 1, r] * x[c + 2, r - 1]
-        if r > 0:
-            # s −= L_r y_{r−1}
-            s0 += S[c, r - 1] * y0[r - 1] + NE[c, r] * y1[r - 1]
-            s1 += SE[c, r - 1] * y0[r - 1] + S[c + 1, r - 1] * y1[r - 1]
-        y0[r] = f[j, r, 0] * s0 + f[j, r, 1] * s1
-        y1[r] = f[j, r, 1] * s0 + f[j, r, 2] * s1
-    x[c, n - 1] = y0[n - 1]
-    x[c + 1, n - 1] = y1[n - 1]
+        y0[r] = b0[r]
+        y1[r] = b1[r]
+    if c > 0:
+        xl = x[c - 1]
+        El = E[c - 1]
+        SEl = SE[c - 1]
+        NEl = NE[c - 1]
+        for r in range(1, n - 1):
+            y0[r] += El[r] * xl[r] + SEl[r - 1] * xl[r - 1] + NEl[r + 1] * xl[r + 1]
+        y0[0] += El[0] * xl[0]
+        if n > 1:
+            y0[0] += NEl[1] * xl[1]
+            y0[n - 1] += El[n - 1] * xl[n - 1] + SEl[n - 2] * xl[n - 2]
+    if c + 2 < m and not fresh:
+        xr = x[c + 2]
+        Er = E[c + 1]
+        SEr = SE[c + 1]
+        NEr = NE[c + 1]
+        for r in range(1, n - 1):
+            y1[r] += Er[r] * xr[r] + SEr[r] * xr[r + 1] + NEr[r] * xr[r - 1]
+        y1[0] += Er[0] * xr[0]
+        if n > 1:
+            y1[0] += SEr[0] * xr[1]
+            y1[n - 1] += Er[n - 1] * xr[n - 1] + NEr[n - 1] * xr[n - 2]
+    a00 = fj[0]
+    a01 = fj[1]
+    a11 = fj[2]
+    for r in range(n):
+        s0 = y0[r]
+        s1 = y1[r]
+        y0[r] = a00[r] * s0 + a01[r] * s1
+        y1[r] = a01[r] * s0 + a11[r] * s1
+    m00 = fj[3]
+    m01 = fj[4]
+    m10 = fj[5]
+    m11 = fj[6]
+    p0 = y0[0]  # M_0 = 0
+    p1 = y1[0]
+    for r in range(1, n):
+        q0 = y0[r] + m00[r] * p0 + m01[r] * p1
+        q1 = y1[r] + m10[r] * p0 + m11[r] * p1
+        y0[r] = q0
+        y1[r] = q1
+        p0 = q0
+        p1 = q1
+    g00 = fj[7]
+    g01 = fj[8]
+    g10 = fj[9]
+    g11 = fj[10]
+    x0 = x[c]
+    x1 = x[c + 1]
+    x0[n - 1] = p0
+    x1[n - 1] = p1
     for r in range(n - 2, -1, -1):
-        x0 = y0[r] - f[j, r, 3] * x[c, r + 1] - f[j, r, 4] * x[c + 1, r + 1]
-        x1 = y1[r] - f[j, r, 5] * x[c, r + 1] - f[j, r, 6] * x[c + 1, r + 1]
-        x[c, r] = x0
-        x[c + 1, r] = x1
+        q0 = y0[r] - g00[r] * p0 - g01[r] * p1
+        q1 = y1[r] - g10[r] * p0 - g11[r] * p1
+        x0[r] = q0
+        x1[r] = q1
+        p0 = q0
+        p1 = q1
 
 
 @njit(cache=True)
@@ -361,10 +450,34 @@ def relax_strips_corrected(C, S, E, SE, NE, cp, inv, f, b, x, xc, pw, pe, add, y
 
 
 @njit(cache=True)
-def _apply(C, S, E, SE, NE, x, out, want_dot):
-    """out = A x for the 9-point stencil; returns x·out if want_dot (same pass)."""
+def relax_strips_corrected_forward(C, S, E, SE, NE, cp, inv, f, b, x, xc, add, y0, y1):
+    """The FORWARD strip sweep after the coarse correction x (+)= P xc, without the
+    prolongation pass: in forward order a block's left neighbour (odd) is already
+    relaxed, so the only corrected values ever read are those of its right neighbour,
+    an even column, i.e. a coarse point, where P is the identity: one column copy per
+    block and no interpolation weights. add: x holds a pre-smoothed iterate (x += P xc);
+    otherwise x was 0 (x = P xc) and need not be set."""
+    m, n = C.shape
+    nb = (m + 1) // 2
+    for j in range(nb):
+        c = 2 * j
+        if c + 2 < m:
+            for r in range(n):
+                x[c + 2, r] = x[c + 2, r] + xc[j + 1, r] if add else xc[j + 1, r]
+        if c + 1 < m:
+            _relax_strip(C, S, E, SE, NE, f, b, x, c, y0, y1)
+        else:
+            _relax_column(C, S, E, SE, NE, cp, inv, b, x, c, y0)
+
+
+@njit(cache=True)
+def _apply(C, S, E, SE, NE, x, out, want_dot, u=None, v=None):
+    """out = A x for the 9-point stencil; returns (x·out, x·u, x·v) if want_dot (same
+    pass; u, v optional, their products 0 if not given)."""
     m, n = C.shape
     dot = 0.0
+    du = 0.0
+    dv = 0.0
     for c in range(m):
         for r in range(n):
             s = C[c, r] * x[c, r]
@@ -387,7 +500,11 @@ def _apply(C, S, E, SE, NE, x, out, want_dot):
             out[c, r] = s
             if want_dot:
                 dot += x[c, r] * s
-    return dot
+                if u is not None:
+                    du += x[c, r] * u[c, r]
+                if v is not None:
+                    dv += x[c, r] * v[c, r]
+    return dot, du, dv
 
 
 @njit(cache=True)
@@ -399,7 +516,7 @@ def apply_operator(C, S, E, SE, NE, x, out):
 @njit(cache=True)
 def apply_operator_dot(C, S, E, SE, NE, x, out):
     """out = A x and returns x·out (one pass, for conjugate gradients)."""
-    return _apply(C, S, E, SE, NE, x, out, True)
+    return _apply(C, S, E, SE, NE, x, out, True)[0]
 
 
 @njit(cache=True)
@@ -426,7 +543,7 @@ def interpolation_weights_into(C, S, E, SE, NE, pw, pe):
     is interpolated exactly next to the seeded rows too.
     """
     m, n = C.shape
-    cp = np.empty(n)
+    cp = np.empty((2, n))
     for i in range(0, m, 2):
         for r in range(n):
             pw[i, r] = 1.0
@@ -443,22 +560,30 @@ def interpolation_weights_into(C, S, E, SE, NE, pw, pe):
                 east = E[i, r] + SE[i, r] + NE[i, r]
             pw[i, r] = west
             pe[i, r] = east
-        # Thomas on tridiag(−S, west + east + vertical links, −S), two right-hand sides
+    # Thomas on tridiag(−S, west + east + vertical links, −S), two right-hand sides; two
+    # odd columns per pass (the recurrences are latency-bound, a division per row: 0.7× the
+    # time of one at a time, measured)
+    for i0 in range(1, m, 4):
+        cnt = 2 if i0 + 2 < m else 1
         for r in range(n):
-            d = pw[i, r] + pe[i, r] + S[i, r]
-            if r > 0:
-                d += S[i, r - 1] + S[i, r - 1] * cp[r - 1]
-                inv = 1.0 / d
-                pw[i, r] = (pw[i, r] + S[i, r - 1] * pw[i, r - 1]) * inv
-                pe[i, r] = (pe[i, r] + S[i, r - 1] * pe[i, r - 1]) * inv
-            else:
-                inv = 1.0 / d
-                pw[i, r] *= inv
-                pe[i, r] *= inv
-            cp[r] = -S[i, r] * inv
+            for q in range(cnt):
+                i = i0 + 2 * q
+                d = pw[i, r] + pe[i, r] + S[i, r]
+                if r > 0:
+                    d += S[i, r - 1] + S[i, r - 1] * cp[q, r - 1]
+                    inv = 1.0 / d
+                    pw[i, r] = (pw[i, r] + S[i, r - 1] * pw[i, r - 1]) * inv
+                    pe[i, r] = (pe[i, r] + S[i, r - 1] * pe[i, r - 1]) * inv
+                else:
+                    inv = 1.0 / d
+                    pw[i, r] *= inv
+                    pe[i, r] *= inv
+                cp[q, r] = -S[i, r] * inv
         for r in range(n - 2, -1, -1):
-            pw[i, r] -= cp[r] * pw[i, r + 1]
-            pe[i, r] -= cp[r] * pe[i, r + 1]
+            for q in range(cnt):
+                i = i0 + 2 * q
+                pw[i, r] -= cp[q, r] * pw[i, r + 1]
+                pe[i, r] -= cp[q, r] * pe[i, r + 1]
 
 
 def interpolation_weights(C, S, E, SE, NE):
@@ -663,7 +788,7 @@ def _setup(Cs, Ss, Es, SEs, NEs, cps, invs, fs, pws, pes):
 def _v_cycle(Cs, Ss, Es, SEs, NEs, cps, invs, fs, pws, pes, bs, xs, k0, b0, x0, y0, y1, pre):
     """One V-cycle from a zero guess on levels k0 … L−1: x0 ≈ A_k0⁻¹ b0; the coarser
     levels use bs[k], xs[k] (k > k0). pre: symmetric V(1,1) (forward sweep before the
-    coarse correction, backward after); otherwise V(0,1), the backward sweep only."""
+    coarse correction, backward after); otherwise V(0,1), the forward sweep after only."""
     L = len(Cs)
     for k in range(k0, L):
         C, S, E, SE, NE = Cs[k], Ss[k], Es[k], SEs[k], NEs[k]
@@ -684,7 +809,7 @@ def _v_cycle(Cs, Ss, Es, SEs, NEs, cps, invs, fs, pws, pes, bs, xs, k0, b0, x0, 
 def _down(C, S, E, SE, NE, cp, inv, f, pw, pe, b, x, bc, y0, y1, pre):
     """From a zero guess: the pre-smoothing sweep (if pre), then the restricted residual
     into bc."""
-    if not pre:  # x = 0: nothing to sweep; relax_strips_corrected never reads x unset
+    if not pre:  # x = 0: nothing to sweep; the sweep after the correction never reads x unset
         _restrict(b, pw, pe, bc)
         return
     relax_strips(C, S, E, SE, NE, cp, inv, f, b, x, False, y0, y1, True)
@@ -693,22 +818,21 @@ def _down(C, S, E, SE, NE, cp, inv, f, pw, pe, b, x, bc, y0, y1, pre):
 
 @njit(cache=True)
 def _up(C, S, E, SE, NE, cp, inv, f, pw, pe, b, x, xc, y0, y1, pre):
-    """The prolonged coarse correction, then the adjoint (backward) smoothing sweep."""
-    relax_strips_corrected(C, S, E, SE, NE, cp, inv, f, b, x, xc, pw, pe, pre, y0, y1)
+    """The prolonged coarse correction, then the smoothing sweep: backward after a forward
+    pre-sweep (pre: the adjoint, for a symmetric cycle), forward otherwise (measured on
+    twin frames: fewer iterations than backward, and no interpolation pass)."""
+    if pre:
+        relax_strips_corrected(C, S, E, SE, NE, cp, inv, f, b, x, xc, pw, pe, True, y0, y1)
+    else:
+        relax_strips_corrected_forward(C, S, E, SE, NE, cp, inv, f, b, x, xc, False, y0, y1)
 
 
 @njit(cache=True)
 def _k_combine(C, S, E, SE, NE, b, c, v, rt):
     """First half of a two-step K-cycle: v = A c, rt = b − (c·b / c·v) v; returns
-    (c·v, c·b)."""
-    apply_operator(C, S, E, SE, NE, c, v)
+    (c·v, c·b). (The products are taken in the operator's pass.)"""
+    rho1, a1, _ = _apply(C, S, E, SE, NE, c, v, True, b)
     m, n = b.shape
-    rho1 = 0.0
-    a1 = 0.0
-    for i in range(m):
-        for j in range(n):
-            rho1 += c[i, j] * v[i, j]
-            a1 += c[i, j] * b[i, j]
     t = a1 / rho1
     for i in range(m):
         for j in range(n):
@@ -719,16 +843,8 @@ def _k_combine(C, S, E, SE, NE, b, c, v, rt):
 @njit(cache=True)
 def _k_finish(C, S, E, SE, NE, c, v, d, w, rt, rho1, a1, x):
     """Second half: x = the A-norm-optimal combination of c and d (two flexible CG steps)."""
-    apply_operator(C, S, E, SE, NE, d, w)
+    beta, gam, a2 = _apply(C, S, E, SE, NE, d, w, True, v, rt)
     m, n = c.shape
-    gam = 0.0
-    beta = 0.0
-    a2 = 0.0
-    for i in range(m):
-        for j in range(n):
-            gam += d[i, j] * v[i, j]
-            beta += d[i, j] * w[i, j]
-            a2 += d[i, j] * rt[i, j]
     rho2 = beta - gam * gam / rho1
     if rho2 <= 1e-14 * beta:  # d adds nothing new: one step
         t1, t2 = a1 / rho1, 0.0
@@ -737,6 +853,279 @@ def _k_finish(C, S, E, SE, NE, c, v, d, w, rt, rho1, a1, x):
     for i in range(m):
         for j in range(n):
             x[i, j] = t1 * c[i, j] + t2 * d[i, j]
+
+
+@njit(cache=True)
+def _dots(z, u, v):
+    """(z·u, z·v) in one pass."""
+    a = 0.0
+    b = 0.0
+    for i in range(z.shape[0]):
+        for j in range(z.shape[1]):
+            a += z[i, j] * u[i, j]
+            b += z[i, j] * v[i, j]
+    return a, b
+
+
+# --- clusters: the near-null modes the hierarchy cannot see ------------------------------
+#
+# (numba passes every array argument of a call with a reference count: in loops over
+# nodes, small helpers taking arrays cost ~100 ns a call, measured. The finds and stencil
+# rows below are therefore written out in place.)
+
+@njit(cache=True)
+def _label_sets(par, length, size, lab, R, max_size):
+    """Labels of the sets of runs 0 … R−1: lab[k] = 0, 1, … (in root order) for the sets
+    of 2 … max_size nodes, −1 otherwise (length: nodes per run; size: scratch). Returns
+    the number of labels."""
+    for k in range(R):  # compress: a set's root is its smallest run, met first
+        par[k] = par[par[k]]
+        size[k] = 0
+    for k in range(R):
+        size[par[k]] += length[k]
+    nk = 0
+    for k in range(R):
+        root = par[k]
+        keep = root == k and 2 <= size[k] <= max_size
+        lab[k] = nk if keep else -1
+        nk += keep
+        lab[k] = lab[root]
+    return nk
+
+
+@njit(cache=True)
+def cluster_setup(C, S, E, SE, NE, t0, t1, max_size, run, start, ibuf, par0, par1, length, size, lab_run, lab0, lab1,
+                  invd0, invd1, g0, parent0):
+    """The clusters: level 0 the connected sets of edges with weight ≥ t0, level 1 those of
+    weight ≥ t1 (t1 < t0, so each level-1 cluster is a union of level-0 ones and single
+    nodes), each kept if it has 2 … max_size nodes. lab0, lab1 (m·n, node c·n + r): the
+    node's cluster or −1; invd: 1 / (1_kᵀ A 1_k); g0[k] = 1_Kᵀ A 1_k and parent0[k] = K
+    for the level-1 cluster K holding level-0 cluster k (−1: none kept); these four have
+    room for one more entry, written by the nodes of no cluster. Returns (n0, n1).
+    The rest: int32 scratch of m·n (run, start, par0, par1, length, size, lab_run) and
+    6·n (ibuf). (numba passes every array argument of a call with a reference count: a
+    helper called per node or union costs ~100 ns, measured, so the loops are written out.)
+
+    Union-find on the vertical runs of links ≥ t0 (run[i]: node i's run), so that an
+    edge costs a union only where it joins a new pair of runs: the consecutive edges
+    between two columns mostly join the same pair. The weights are speckle, so branches
+    on them mispredict half the time (measured: ~5 ns a node): the runs and the list of
+    new pairs are formed without branches, the unions only are branched on."""
+    m, n = C.shape
+    N = m * n
+    R = 0
+    for c in range(m):  # the runs; length[k]: run k's first node, for now
+        base = c * n
+        for r in range(n):
+            s = np.int32(r == 0) | np.int32(S[c, r - 1 if r > 0 else 0] < t0)
+            start[base + r] = s
+            length[R] = base + r
+            R += s
+            run[base + r] = R - 1
+    for k in range(R):
+        length[k] = (length[k + 1] if k + 1 < R else N) - length[k]
+        par0[k] = k
+        par1[k] = k
+    for c in range(m):
+        base = c * n
+        q = 0  # level-1 links between the runs of this column: [t1, t0)
+        for r in range(1, n):
+            ibuf[q] = run[base + r]
+            q += start[base + r] & np.int32(S[c, r - 1] >= t1)
+        for k in range(q):
+                x = ibuf[k] - 1
+                y = ibuf[k]
+                while par1[x] != x:  # union (root: the smaller index), written out: see above
+                    par1[x] = par1[par1[x]]
+                    x = par1[x]
+                while par1[y] != y:
+                    par1[y] = par1[par1[y]]
+                    y = par1[y]
+                if x < y:
+                    par1[y] = x
+                elif y < x:
+                    par1[x] = y
+        if c == 0:
+            continue
+        prev = base - n
+        for d in range(3):  # the edges from column c − 1: right, down-right, up-right
+            W = E if d == 0 else SE if d == 1 else NE
+            dr = 0 if d == 0 else 1 if d == 1 else -1
+            q0 = 0
+            q1 = 0
+            s0p = 0
+            s1p = 0
+            for r in range(1 if dr < 0 else 0, n - 1 if dr > 0 else n):
+                # a new pair: a strong edge after a weak one, or a run starting in either
+                # column (bitwise, not `and` / `or`: those short-circuit, i.e. branch)
+                w = W[c - 1, r]
+                fresh = start[prev + r] | start[base + r + dr]
+                s0 = np.int32(w >= t0)
+                s1 = np.int32(w >= t1)
+                ibuf[q0] = r
+                q0 += s0 & (fresh | (1 - s0p))
+                ibuf[n + q1] = r
+                q1 += s1 & (fresh | (1 - s1p))
+                s0p = s0
+                s1p = s1
+            for level in range(2):
+                par = par0 if level == 0 else par1
+                for k in range(q0 if level == 0 else q1):
+                    r = ibuf[level * n + k]
+                    x = run[prev + r]
+                    y = run[base + r + dr]
+                    while par[x] != x:  # union (root: the smaller index), written out: see above
+                        par[x] = par[par[x]]
+                        x = par[x]
+                    while par[y] != y:
+                        par[y] = par[par[y]]
+                        y = par[y]
+                    if x < y:
+                        par[y] = x
+                    elif y < x:
+                        par[x] = y
+    n0 = _label_sets(par0, length, size, lab_run, R, max_size)
+    for i in range(N):
+        lab0[i] = lab_run[run[i]]
+    n1 = _label_sets(par1, length, size, lab_run, R, max_size)
+    for i in range(N):
+        lab1[i] = lab_run[run[i]]
+    # 1_kᵀ A 1_k = Σ_{i∈k} (C_i − Σ_{j∈k} w_ij), and g0[k] = 1_Kᵀ A 1_k = Σ_{i∈k} (C_i −
+    # Σ_{j∈K} w_ij): per node, then summed (entry −1 = the last: the nodes of no cluster)
+    invd0[: n0 + 1] = 0.0
+    invd1[: n1 + 1] = 0.0
+    g0[: n0 + 1] = 0.0
+    invd0[-1] = 0.0
+    for c in range(m):
+        for r in range(n):
+            i = c * n + r
+            a0 = lab0[i]
+            a1 = lab1[i]
+            if a0 < 0 and a1 < 0:
+                continue
+            v0 = C[c, r]  # minus the links to the same cluster, level 0 and 1
+            v1 = C[c, r]
+            if 0 < c < m - 1 and 0 < r < n - 1:  # interior: branch-free (lab == a as 0 / 1)
+                for q in range(8):
+                    if q == 0:
+                        j, w = i - 1, S[c, r - 1]
+                    elif q == 1:
+                        j, w = i + 1, S[c, r]
+                    elif q == 2:
+                        j, w = i - n, E[c - 1, r]
+                    elif q == 3:
+                        j, w = i - n - 1, SE[c - 1, r - 1]
+                    elif q == 4:
+                        j, w = i - n + 1, NE[c - 1, r + 1]
+                    elif q == 5:
+                        j, w = i + n, E[c, r]
+                    elif q == 6:
+                        j, w = i + n + 1, SE[c, r]
+                    else:
+                        j, w = i + n - 1, NE[c, r]
+                    v0 -= w * (lab0[j] == a0)
+                    v1 -= w * (lab1[j] == a1)
+            else:
+                for q in range(8):
+                    if q == 0:
+                        if r == 0:
+                            continue
+                        j, w = i - 1, S[c, r - 1]
+                    elif q == 1:
+                        if r == n - 1:
+                            continue
+                        j, w = i + 1, S[c, r]
+                    elif q < 5:
+                        if c == 0:
+                            continue
+                        if q == 2:
+                            j, w = i - n, E[c - 1, r]
+                        elif q == 3:
+                            if r == 0:
+                                continue
+                            j, w = i - n - 1, SE[c - 1, r - 1]
+                        else:
+                            if r == n - 1:
+                                continue
+                            j, w = i - n + 1, NE[c - 1, r + 1]
+                    else:
+                        if c == m - 1:
+                            continue
+                        if q == 5:
+                            j, w = i + n, E[c, r]
+                        elif q == 6:
+                            if r == n - 1:
+                                continue
+                            j, w = i + n + 1, SE[c, r]
+                        else:
+                            if r == 0:
+                                continue
+                            j, w = i + n - 1, NE[c, r]
+                    v0 -= w * (lab0[j] == a0)
+                    v1 -= w * (lab1[j] == a1)
+            invd0[a0] += v0  # entry −1: the nodes of no cluster
+            g0[a0] += v1 * (a1 >= 0)
+            parent0[a0] = a1
+            invd1[a1] += v1
+    for k in range(n0):
+        invd0[k] = 1.0 / invd0[k]
+    for k in range(n1):
+        invd1[k] = 1.0 / invd1[k]
+    return n0, n1
+
+
+@njit(cache=True)
+def cluster_correct(E, SE, NE, z, xc, lab0, lab1, invd0, invd1, g0, parent0, n0, n1, rho0, rho1, u, v):
+    """z += the cluster corrections, for z the output of a cycle whose last operation was
+    the forward strip sweep after the coarse correction xc (level 1's solution); returns
+    (z·u, z·v) of the corrected z, taken in the same pass (for the outer iteration).
+
+    Each cluster's constant is shifted by the energy-optimal amount 1_kᵀ ρ / 1_kᵀ A 1_k
+    (ρ = r − A z): all level-0 clusters at once, then the level-1 clusters against the
+    residual left by their level-0 ones (g0; the couplings to other level-0 clusters,
+    < t1, are left out). ρ is not formed with the operator: after that sweep it is zero
+    on every strip's first column and, on its second column c, is the coupling to column
+    c + 1's change between the value the strip was solved against (P xc = xc at a coarse
+    point) and its final value (as in _restrict_after_sweep)."""
+    m, n = z.shape
+    rho0[:n0] = 0.0
+    rho1[:n1] = 0.0
+    for c in range(1, m - 1, 2):
+        J = (c + 1) // 2
+        base = c * n
+        for r in range(n):
+            k0 = lab0[base + r]
+            k1 = lab1[base + r]
+            if k0 < 0 and k1 < 0:
+                continue
+            res = E[c, r] * (z[c + 1, r] - xc[J, r])
+            if r < n - 1:
+                res += SE[c, r] * (z[c + 1, r + 1] - xc[J, r + 1])
+            if r > 0:
+                res += NE[c, r] * (z[c + 1, r - 1] - xc[J, r - 1])
+            if k0 >= 0:
+                rho0[k0] += res
+            if k1 >= 0:
+                rho1[k1] += res
+    for k in range(n0):
+        rho0[k] *= invd0[k]  # now the level-0 shifts
+        K = parent0[k]
+        if K >= 0:
+            rho1[K] -= g0[k] * rho0[k]
+    for k in range(n1):
+        rho1[k] *= invd1[k]
+    rho0[-1] = 0.0  # the entry of the nodes of no cluster (label −1)
+    rho1[-1] = 0.0
+    zu = 0.0
+    zv = 0.0
+    for c in range(m):
+        base = c * n
+        for r in range(n):
+            zz = z[c, r] + rho0[lab0[base + r]] + rho1[lab1[base + r]]
+            z[c, r] = zz
+            zu += zz * u[c, r]
+            zv += zz * v[c, r]
+    return zu, zv
 
 
 class Workspace:
@@ -754,12 +1143,20 @@ class Workspace:
                 lists[k].append(np.zeros((mk, n)))
             lists["cp"].append(np.zeros(n))
             lists["inv"].append(np.zeros(n))
-            lists["f"].append(np.zeros((max(mk // 2, 1), n, 7)))
+            lists["f"].append(np.zeros((max(mk // 2, 1), STRIP_RECORD, n)))
         self.lists = lists
         self.y0, self.y1 = np.empty(n), np.empty(n)
         self.scratch = np.empty((5, m, n + 2))  # edge weights and the weighted image (image_stencil)
         self._kscratch = {}  # level: the K-cycle's five vectors there (allocated on first use)
         self.rhs = np.empty((m, n))
+        N = m * n
+        self.run, self.start, self.par0, self.par1, self.length, self.size, self.lab_run, self.lab0, self.lab1 = (
+            np.empty(N, np.int32) for _ in range(9))
+        self.ibuf = np.empty(6 * n, np.int32)
+        self.invd0, self.invd1, self.g0 = np.empty(N // 2 + 2), np.empty(N // 2 + 2), np.empty(N // 2 + 2)
+        self.parent0 = np.empty(N // 2 + 2, np.int32)
+        self.rho0, self.rho1 = np.empty(N // 2 + 2), np.empty(N // 2 + 2)
+        self.n_clusters = (0, 0)
         self.cg = tuple(np.empty((m, n)) for _ in range(4))  # r, z, p, Ap of conjugate gradients
 
     def kscratch(self, k: int) -> tuple:
@@ -779,7 +1176,7 @@ class Hierarchy:
     With a Workspace whose finest stencil arrays are C … NE themselves, nothing is
     allocated or copied (the fast path); otherwise the fine stencil is copied in."""
 
-    def __init__(self, C, S, E, SE, NE, workspace: Workspace | None = None):
+    def __init__(self, C, S, E, SE, NE, workspace: Workspace | None = None, clusters: bool = True):
         ws = workspace if workspace is not None else Workspace(*C.shape)
         L = ws.lists
         for key, arr in zip(("C", "S", "E", "SE", "NE"), (C, S, E, SE, NE)):
@@ -788,6 +1185,11 @@ class Hierarchy:
         _setup(L["C"], L["S"], L["E"], L["SE"], L["NE"], L["cp"], L["inv"], L["f"], L["pw"], L["pe"])
         self.ws = ws
         self.levels = [tuple(L[k][i] for k in ("C", "S", "E", "SE", "NE")) for i in range(len(L["C"]))]
+        self.clusters = bool(clusters)
+        if clusters:
+            ws.n_clusters = cluster_setup(*self.levels[0], CLUSTER_THRESHOLDS[0], CLUSTER_THRESHOLDS[1],
+                                          CLUSTER_MAX_SIZE, ws.run, ws.start, ws.ibuf, ws.par0, ws.par1, ws.length,
+                                          ws.size, ws.lab_run, ws.lab0, ws.lab1, ws.invd0, ws.invd1, ws.g0, ws.parent0)
 
     def v_cycle_into(self, b: np.ndarray, x: np.ndarray) -> None:
         """x = V-cycle(b): one symmetric V(1,1)-cycle from a zero guess, an SPD
@@ -795,6 +1197,17 @@ class Hierarchy:
         L = self.ws.lists
         _v_cycle(L["C"], L["S"], L["E"], L["SE"], L["NE"], L["cp"], L["inv"], L["f"], L["pw"], L["pe"],
                  L["b"], L["x"], 0, b, x, self.ws.y0, self.ws.y1, True)
+
+    def correct_clusters(self, z: np.ndarray, u: np.ndarray, v: np.ndarray) -> tuple[float, float]:
+        """z += the cluster corrections (cluster_correct), for z just computed by
+        k_cycle_into with pre=False; returns (z·u, z·v) (taken in the same pass)."""
+        ws = self.ws
+        if not self.clusters or len(self.levels) < 2:
+            return _dots(z, u, v)
+        L = ws.lists
+        return cluster_correct(L["E"][0], L["SE"][0], L["NE"][0], z, L["x"][1], ws.lab0, ws.lab1, ws.invd0,
+                               ws.invd1, ws.g0, ws.parent0, ws.n_clusters[0], ws.n_clusters[1], ws.rho0, ws.rho1,
+                               u, v)
 
     def smooth(self, b: np.ndarray, x: np.ndarray, reverse: bool = False) -> None:
         """One block Gauss–Seidel strip sweep on the finest level, in place."""
@@ -808,7 +1221,7 @@ class Hierarchy:
         return x
 
     def k_cycle_into(self, b: np.ndarray, x: np.ndarray, k_levels: tuple = K_LEVELS, pre: bool = False) -> None:
-        """x ≈ A⁻¹ b by a K-cycle of V(0,1) cycles: on every level only the backward strip
+        """x ≈ A⁻¹ b by a K-cycle of V(0,1) cycles: on every level only the forward strip
         sweep after the coarse correction (no pre-smoothing), and on the levels k_levels
         (≥ 1) the problem is solved by two flexible-CG steps preconditioned by the cycle
         from that level down (Notay & Vassilevski, Numer. Linear Algebra Appl. 15, 2008).

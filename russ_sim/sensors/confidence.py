@@ -16,17 +16,18 @@ Two solvers of the SAME linear system:
   * "exact": SuperLU direct sparse solve at full resolution (the reference, ~1–3 s);
   * "fast": flexible conjugate gradients preconditioned by a semicoarsening multigrid
     K-cycle (column-strip smoother, Schaffer interpolation, Galerkin coarse operators;
-    V(0,1) cycles, i.e. one backward strip sweep after each coarse correction and none
-    before, with two inner CG steps on level 2; see _confidence_mg), compiled with numba,
-    stopped at a relative residual of `tol` (default 4e-6: 10 iterations on twin frames).
-    The stopping rule was chosen on the error against "exact", not on the residual:
-    speckle leaves small pixel islands tied to the rest by ε-weight edges, and the coarse
-    levels under-resolve a smooth depth-band mode across the whole width, near-null modes
-    that the residual understates (and by how much depends on the cycle: without
-    pre-smoothing the residual falls faster than the error). Measured on four 550×375
-    twin B-mode frames (scripts/bench_sensors.py and tests/test_confidence.py): tol 4e-6
-    gives mean 0.0013–0.0023 / max 0.020–0.026; 5e-6, 9 iterations, mean ≤ 0.0034 /
-    max ≤ 0.033; 3e-6, 11–12 iterations, mean ≤ 0.0016 / max ≤ 0.022.
+    V(0,1) cycles, i.e. one forward strip sweep after each coarse correction and none
+    before, with two inner CG steps on levels 1 and 2) followed by corrections of the
+    pixel clusters that the hierarchy cannot see (see _confidence_mg), compiled with
+    numba, stopped at a relative residual of `tol` (default 1e-5: 4–5 iterations on twin
+    frames). The stopping rule was chosen on the error against "exact", not on the
+    residual: speckle leaves small pixel islands tied to the rest by ε-weight edges, and
+    the coarse levels under-resolve a smooth depth-band mode across the whole width,
+    near-null modes that the residual understates. Measured on 84 550×375 twin B-mode
+    frames (probe pressed at random points along and across the arm, 1–8 N, tilted up to
+    ±0.25 rad, partly uncoupled; rendered as in tests/test_confidence.py), worst frame:
+    tol 1e-5 mean 0.0042 / max 0.034 (4 iterations on 79 frames, 5 on 5); 8e-6 mean
+    0.0041 / max 0.030 (5 on 21); 1.3e-5 max 0.051 (3 on 14 frames).
     Solving a downsampled image instead is not a valid shortcut (mean error 0.17–0.24,
     FACTS.md §9): the full-resolution system is solved.
 """
@@ -46,7 +47,7 @@ from . import _confidence_mg as mg
 
 EPSILON = 1e-5  # added to every weight (reference code: 10e-6)
 MAX_ITERATIONS = 200
-TOL = 4e-6  # default stopping residual of "fast", chosen on the error vs "exact" (see above)
+TOL = 1e-5  # default stopping residual of "fast", chosen on the error vs "exact" (see above)
 SYMMETRIC_BELOW = 1e-6  # tighter tolerances: V(1,1) cycles (better asymptotic rate, see _confidence_mg)
 METHODS = ("fast", "exact")
 
@@ -102,11 +103,12 @@ def confidence_map(
     """Confidence in [0, 1] per pixel, same shape as `image` (rows = depth).
 
     method: "fast" (multigrid-preconditioned CG, default) or "exact" (direct sparse solve).
-    tol: relative residual at which "fast" stops. The default 4e-6 keeps the error
-    against "exact" at mean ≤ 0.0025 / max ≤ 0.03 on twin frames (the goal is < 0.01 /
-    < 0.05); smaller values trade time for accuracy (measured, scripts/bench_sensors.py). initial: a previous map of the same shape to
-    start "fast" from (consecutive frames of a sweep are similar). If "fast" has not
-    converged after `MAX_ITERATIONS`, the exact solve is used and a RuntimeWarning says so.
+    tol: relative residual at which "fast" stops. The default 1e-5 keeps the error
+    against "exact" at mean ≤ 0.0042 / max ≤ 0.034 on 84 twin frames (the goal is < 0.01
+    / < 0.05); smaller values trade time for accuracy. initial: a previous map of the same
+    shape to start "fast" from (consecutive frames of a sweep are similar). If "fast" has
+    not converged after `MAX_ITERATIONS`, the exact solve is used and a RuntimeWarning
+    says so.
     """
     if method not in METHODS:
         raise ValueError(f"method must be one of {METHODS}, got {method!r}")
@@ -219,38 +221,43 @@ def _solve_fast_image(a: np.ndarray, alpha: float, beta: float, gamma: float, to
     return x, iterations
 
 
-def _pcg(ws: mg.Workspace, tol: float, x0: np.ndarray | None, k_levels: tuple = mg.K_LEVELS) -> tuple[np.ndarray, int]:
-    """Flexible CG on the workspace's fine stencil, preconditioned by one K-cycle per
-    iteration (see mg.Hierarchy.k_cycle_into). Returns x (rows × columns, a new array) and
-    the iteration count (−1: not converged)."""
+def _pcg(ws: mg.Workspace, tol: float, x0: np.ndarray | None, k_levels: tuple | None = None) -> tuple[np.ndarray, int]:
+    """Flexible CG on the workspace's fine stencil, preconditioned by one K-cycle and the
+    cluster corrections per iteration (see mg.Hierarchy.k_cycle_into, correct_clusters).
+    Returns x (rows × columns, a new array) and the iteration count (−1: not converged).
+    The convergence test comes right after the update, so no cycle is spent on a
+    preconditioned residual that would not be used."""
+    k_levels = mg.K_LEVELS if k_levels is None else k_levels
     C, S, E, SE, NE, b = ws.fine()
-    hierarchy = mg.Hierarchy(C, S, E, SE, NE, workspace=ws)
+    pre = tol < SYMMETRIC_BELOW
+    hierarchy = mg.Hierarchy(C, S, E, SE, NE, workspace=ws, clusters=not pre)
     r, z, p, Ap = ws.cg
     x = np.zeros_like(b) if x0 is None else np.array(x0.T, dtype=np.float64, order="C")
     if x0 is not None:  # the cycle has no pre-smoothing: take the start's rough error off first
         hierarchy.smooth(b, x)
     mg.residual(C, S, E, SE, NE, b, x, r)
-    pre = tol < SYMMETRIC_BELOW
-    hierarchy.k_cycle_into(r, z, k_levels, pre)
-    p[:] = z
-    rz = _dot(r, z)
     stop = tol * tol * _dot(b, b)
+    if _dot(r, r) <= stop:
+        return x.T, 0
+    hierarchy.k_cycle_into(r, z, k_levels, pre)
+    rz = hierarchy.correct_clusters(z, r, r)[0]
+    p[:] = z
     iterations = 0
-    rr = _dot(r, r)
-    while rr > stop:
+    while True:
+        step = rz / mg.apply_operator_dot(C, S, E, SE, NE, p, Ap)
+        rr = _cg_update(step, p, Ap, x, r)
+        iterations += 1
+        if rr <= stop:
+            return x.T, iterations
         if iterations == MAX_ITERATIONS:
             warnings.warn(f"confidence_map: fast solver did not reach tol={tol} in {MAX_ITERATIONS} iterations; "
                           "used the exact solve", RuntimeWarning, stacklevel=4)
             return x.T, -1
-        step = rz / mg.apply_operator_dot(C, S, E, SE, NE, p, Ap)
-        rr = _cg_update(step, p, Ap, x, r)
         hierarchy.k_cycle_into(r, z, k_levels, pre)
-        rz_new, z_ap = _dot2(z, r, Ap)
+        rz_new, z_ap = hierarchy.correct_clusters(z, r, Ap)
         # flexible (Polak–Ribière) β = z·(r_new − r_old)/rz_old, r_old − r_new = step·Ap
         _xpay(z, -step * z_ap / rz, p)  # p = z + β p
         rz = rz_new
-        iterations += 1
-    return x.T, iterations
 
 
 @njit(cache=True)
@@ -260,18 +267,6 @@ def _dot(a, b):
         for j in range(a.shape[1]):
             s += a[i, j] * b[i, j]
     return s
-
-
-@njit(cache=True)
-def _dot2(z, a, b):
-    """(z·a, z·b) in one pass."""
-    s = 0.0
-    t = 0.0
-    for i in range(z.shape[0]):
-        for j in range(z.shape[1]):
-            s += z[i, j] * a[i, j]
-            t += z[i, j] * b[i, j]
-    return s, t
 
 
 @njit(cache=True)
