@@ -85,10 +85,88 @@ def test_fused_network_matches_the_trained_one():
     assert torch.allclose(ref, fused, atol=1e-4)
 
 
+def test_sub_pixel_head_starts_at_the_coarse_output():
+    coarse = UNetVGG16(width=0.0625).eval()
+    fine = UNetVGG16(width=0.0625, out_scale=2).eval()
+    missing = fine.load_state_dict(coarse.state_dict(), strict=False).missing_keys
+    assert sorted(missing) == ["head_sub.bias", "head_sub.weight"]
+    x = torch.rand(1, 3, 64, 96) - 0.5
+    with torch.no_grad():
+        ref = torch.nn.functional.interpolate(coarse(x), scale_factor=2.0, mode="bilinear", align_corners=False)
+        assert torch.allclose(fine(x), ref)
+
+
+# --- the zoom window (shipped forearm net) -----------------------------------------------------
+
+def test_zoom_window_holds_the_box_at_native_scale_and_shrinks_only_when_it_must():
+    from russ_sim.perception.segmenter import zoom_crop, zoom_window
+
+    crop = (224, 160)
+    w = zoom_window((100, 200, 266, 332), (512, 384), crop, 512, 12)  # the largest arm box seen
+    assert w.scale == 1.0 and w.scaled_size == (512, 384)
+    assert w.x0 <= 100 and w.x0 + 224 >= 266 and w.y0 <= 200 and w.y0 + 160 >= 332
+    w = zoom_window((0, 0, 40, 30), (512, 384), crop, 512, 12)  # in a corner: kept inside the frame
+    assert (w.x0, w.y0, w.scale) == (0, 0, 1.0)
+    w = zoom_window((0, 0, 400, 300), (512, 384), crop, 512, 12)  # too large: zoomed out to fit
+    assert w.scale == pytest.approx((160 - 24) / 300)
+    w = zoom_window((400, 300, 480, 380), (2048, 1536), crop, 512, 12)  # a 4x frame: the camera's scale
+    assert w.scale == 0.25 and w.scaled_size == (512, 384)
+    w = zoom_window(None, (512, 384), crop, 512, 12)  # nothing located: the whole frame, padded
+    img = np.random.default_rng(0).integers(0, 255, (384, 512, 3), dtype=np.uint8)
+    out = zoom_crop(img, w, crop)
+    assert out.shape == (160, 224, 3) and w.scaled_size == (213, 160) and w.x0 == -5
+    assert (out[:, :5] == 128).all() and (out[:, -6:] == 128).all()
+    np.testing.assert_array_equal(out[:, 5:218], cv2_area(img, (213, 160)))
+
+
+def cv2_area(img, size):
+    import cv2
+
+    return cv2.resize(img, size, interpolation=cv2.INTER_AREA)
+
+
+def test_locator_box_keeps_the_large_blobs():
+    from russ_sim.perception.segmenter import locator_box
+
+    z = np.full((96, 128), -5.0)
+    assert locator_box(z, (512, 384), 0.15) is None
+    z[40:50, 30:80] = 3.0  # the arm, split by the probe
+    z[40:50, 85:100] = 3.0
+    z[10:12, 0:2] = 3.0  # a speck: ignored
+    assert locator_box(z, (512, 384), 0.15) == (120.0, 160.0, 400.0, 200.0)
+
+
+def test_zoom_checkpoint_round_trip(tmp_path):
+    from russ_sim.perception.segmenter import LearnedSegmenter
+
+    torch.manual_seed(0)
+    main, locator = UNetVGG16(width=0.0625), UNetVGG16(width=0.0625, n_classes=1)
+    locator.init_head_bias([0.5])  # locates "everything": the window is the whole frame, zoomed out
+    sd = {**main.state_dict(), **{f"locator.{k}": v for k, v in locator.state_dict().items()}}
+    path = tmp_path / "zoom.pt"
+    save_checkpoint(path, arch="unet_vgg16", state_dict=sd, train_config={}, metrics={},
+                    arch_config={"width": 0.0625, "n_classes": 2, "input_width": 224, "input_height": 160,
+                                 "variant": "forearm", "zoom": {"locator_width": 0.0625, "locator_input": [128, 96],
+                                                                "ref_width": 512, "margin": 12, "min_share": 0.15}})
+    seg = load_arm_segmenter("forearm", weights=path)
+    assert isinstance(seg, LearnedSegmenter) and seg.zoom is not None
+    rgb = np.random.default_rng(1).integers(0, 255, (384, 512, 3), dtype=np.uint8)
+    masks = seg.masks(rgb)
+    assert masks.arm.shape == (384, 512) and masks.robot.shape == (384, 512)
+    np.testing.assert_array_equal(seg(rgb), masks.arm)
+    assert seg(np.kron(rgb, np.ones((2, 2, 1), np.uint8))).shape == (768, 1024)
+    bad = tmp_path / "bad.pt"
+    save_checkpoint(bad, arch="unet_vgg16", state_dict=main.state_dict(), train_config={}, metrics={},
+                    arch_config={"width": 0.0625, "n_classes": 2, "input_width": 224, "input_height": 160,
+                                 "variant": "forearm", "zoom": {"locator_width": 0.0625}})
+    with pytest.raises(CheckpointError):
+        load_arm_segmenter("forearm", weights=bad)
+
+
 # --- shipped checkpoints on fresh renders ---------------------------------------------------
 
-# Bounds below the held-out means of MODEL_CARD.md (arm ≈ 0.96, forearm ≈ 0.88 ± 0.15).
-@pytest.mark.parametrize("variant, seed, bound", [("arm", 7001, 0.93), ("forearm", 7002, 0.8)])
+# Bounds below the held-out means of MODEL_CARD.md (arm 0.964 ± 0.031, forearm 0.962 ± 0.083).
+@pytest.mark.parametrize("variant, seed, bound", [("arm", 7001, 0.93), ("forearm", 7002, 0.9)])
 def test_shipped_segmenter_on_fresh_renders(variant, seed, bound):
     from russ_sim.training.arm_scenes import ArmSceneConfig, ArmSceneRenderer
 

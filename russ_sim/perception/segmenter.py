@@ -5,6 +5,11 @@ Backends (`load_arm_segmenter(backend=…)`):
     area-resized to the net's input, the logits are resized back bilinearly (sub-pixel
     edges) and thresholded at 0. The net also segments the robot, which the motion
     trigger uses to ignore what the robot occludes.
+    A checkpoint with a "zoom" section (the shipped forearm one) first finds the arm with
+    a small locator net on a 128×96 copy of the frame, then runs the main net on a window
+    around it at up to the camera's native scale (`zoom_window`): the thin forearm is
+    twice as many pixels across as in a whole-frame 256×192 input, for the same time.
+    Outside the window the mask is False.
   * "oracle": the ground-truth segmentation of the MuJoCo state (for ablations only; it
     needs the camera and the data, and ignores the pixels it is given).
   * "threshold": a non-learned baseline — an HSV colour box around skin tones, a
@@ -58,19 +63,137 @@ def input_tensor(images: np.ndarray) -> torch.Tensor:
     return x.mul_(1.0 / 255.0).sub_(0.5)
 
 
+class ZoomWindow(NamedTuple):
+    """Where the main net looks: the frame area-resized to `scaled_size` (w, h), then the
+    crop whose top-left corner is (x0, y0) in it (parts outside are padded)."""
+
+    scale: float  # net-input pixels per frame pixel
+    x0: int
+    y0: int
+    scaled_size: tuple[int, int]
+
+
+ZOOM_PAD = 128  # RGB value of padding outside the frame (mid-grey: 0 after input_tensor's centring)
+ZOOM_OUTSIDE_LOGIT = -20.0  # logit given to every pixel the window does not cover
+
+
+def zoom_window(bbox: tuple[float, float, float, float] | None, frame_size: tuple[int, int],
+                crop_size: tuple[int, int], ref_width: int, margin: int) -> ZoomWindow:
+    """The window of size `crop_size` (net input) centred on `bbox` (x0, y0, x1, y1 in
+    frame pixels), at the scale of a `ref_width`-wide frame (the training camera's) or
+    smaller if the box plus `margin` (net pixels) on each side would not fit; bbox None:
+    the whole frame. Inside the scaled frame when it fits."""
+    W, H = frame_size
+    cw, ch = crop_size
+    if bbox is None:
+        s, cx, cy = min(cw / W, ch / H), W / 2, H / 2
+    else:
+        bx0, by0, bx1, by1 = bbox
+        s = min(ref_width / W, (cw - 2 * margin) / max(bx1 - bx0, 1.0), (ch - 2 * margin) / max(by1 - by0, 1.0))
+        cx, cy = (bx0 + bx1) / 2, (by0 + by1) / 2
+    sw, sh = max(1, int(round(W * s))), max(1, int(round(H * s)))
+    x0 = int(round(cx * sw / W - cw / 2))
+    y0 = int(round(cy * sh / H - ch / 2))
+    x0 = min(max(x0, 0), sw - cw) if sw >= cw else -((cw - sw) // 2)
+    y0 = min(max(y0, 0), sh - ch) if sh >= ch else -((ch - sh) // 2)
+    return ZoomWindow(float(s), x0, y0, (sw, sh))
+
+
+def zoom_crop(image: np.ndarray, win: ZoomWindow, crop_size: tuple[int, int], pad: float = ZOOM_PAD) -> np.ndarray:
+    """The window of `image` (H, W[, C]; uint8 or float) area-resized to win.scaled_size."""
+    cw, ch = crop_size
+    sw, sh = win.scaled_size
+    scaled = image if (image.shape[1], image.shape[0]) == (sw, sh) else cv2.resize(image, (sw, sh),
+                                                                                   interpolation=cv2.INTER_AREA)
+    xa, ya = max(win.x0, 0), max(win.y0, 0)
+    xb, yb = min(win.x0 + cw, sw), min(win.y0 + ch, sh)
+    if (xa, ya, xb, yb) == (win.x0, win.y0, win.x0 + cw, win.y0 + ch):
+        return scaled[ya:yb, xa:xb]
+    out = np.full((ch, cw) + image.shape[2:], pad, dtype=image.dtype)
+    if xb > xa and yb > ya:
+        out[ya - win.y0:yb - win.y0, xa - win.x0:xb - win.x0] = scaled[ya:yb, xa:xb]
+    return out
+
+
+def locator_box(logits: np.ndarray, frame_size: tuple[int, int], min_share: float) -> tuple | None:
+    """Box (x0, y0, x1, y1, frame pixels) around the locator's skin blobs (logits > 0 on
+    its grid) of at least `min_share` of the largest one's area; None if there are none."""
+    m = (logits > 0).astype(np.uint8)
+    n, _, stats, _ = cv2.connectedComponentsWithStats(m, connectivity=8)
+    if n <= 1:
+        return None
+    area = stats[1:, cv2.CC_STAT_AREA]
+    keep = stats[1:][area >= min_share * area.max()]
+    x0, y0 = keep[:, cv2.CC_STAT_LEFT].min(), keep[:, cv2.CC_STAT_TOP].min()
+    x1 = (keep[:, cv2.CC_STAT_LEFT] + keep[:, cv2.CC_STAT_WIDTH]).max()
+    y1 = (keep[:, cv2.CC_STAT_TOP] + keep[:, cv2.CC_STAT_HEIGHT]).max()
+    fx, fy = frame_size[0] / m.shape[1], frame_size[1] / m.shape[0]
+    return (float(x0 * fx), float(y0 * fy), float(x1 * fx), float(y1 * fy))
+
+
+class ZoomPipeline:
+    """Locator net → window → main net → logits at the frame's size (see the module doc).
+    Both nets must be in eval mode; `zoom` is the checkpoint's arch_config["zoom"]."""
+
+    def __init__(self, main: torch.nn.Module, locator: torch.nn.Module, crop_size: tuple[int, int], zoom: dict) -> None:
+        self.main, self.locator = main, locator
+        self.crop_size = tuple(crop_size)
+        self.locator_size = tuple(int(v) for v in zoom["locator_input"])
+        self.ref_width = int(zoom["ref_width"])
+        self.margin = int(zoom["margin"])
+        self.min_share = float(zoom["min_share"])
+
+    @staticmethod
+    def _run(net: torch.nn.Module, image: np.ndarray) -> torch.Tensor:
+        return net(input_tensor(image[None]).contiguous(memory_format=torch.channels_last))[0]
+
+    @torch.inference_mode()
+    def window(self, rgb: np.ndarray) -> ZoomWindow:
+        z = self._run(self.locator, to_network_input(rgb, self.locator_size))[0].numpy()
+        box = locator_box(z, (rgb.shape[1], rgb.shape[0]), self.min_share)
+        return zoom_window(box, (rgb.shape[1], rgb.shape[0]), self.crop_size, self.ref_width, self.margin)
+
+    @torch.inference_mode()
+    def logits(self, rgb: np.ndarray, classes: slice = slice(None)) -> torch.Tensor:
+        win = self.window(rgb)
+        out = self._run(self.main, zoom_crop(rgb, win, self.crop_size))[classes]
+        cw, ch = self.crop_size
+        sw, sh = win.scaled_size
+        canvas = torch.full((out.shape[0], sh, sw), ZOOM_OUTSIDE_LOGIT)
+        xa, ya, xb, yb = max(win.x0, 0), max(win.y0, 0), min(win.x0 + cw, sw), min(win.y0 + ch, sh)
+        if xb > xa and yb > ya:
+            canvas[:, ya:yb, xa:xb] = out[:, ya - win.y0:yb - win.y0, xa - win.x0:xb - win.x0]
+        if (sw, sh) != (rgb.shape[1], rgb.shape[0]):
+            canvas = torch.nn.functional.interpolate(canvas[None], size=rgb.shape[:2], mode="bilinear",
+                                                     align_corners=False)[0]
+        return canvas
+
+
 class LearnedSegmenter:
     """UNet-VGG16 from a checkpoint. Call with an RGB frame → bool arm mask of its size."""
 
     def __init__(self, path: Path) -> None:
         blob = read_checkpoint(path, "unet_vgg16")
         cfg = blob["arch_config"]
+        zoom = cfg.get("zoom")
         try:
             self.input_size = (int(cfg["input_width"]), int(cfg["input_height"]))
-            model = UNetVGG16(width=float(cfg["width"]), n_classes=int(cfg["n_classes"]))
+            model = UNetVGG16(width=float(cfg["width"]), n_classes=int(cfg["n_classes"]),
+                              out_scale=int(cfg.get("out_scale", 1)))
+            locator = UNetVGG16(width=float(zoom["locator_width"]), n_classes=1) if zoom is not None else None
         except (KeyError, TypeError, ValueError) as exc:
             raise CheckpointError(f"checkpoint {path} has an unusable arch_config {cfg}: {exc}") from None
-        load_state(model, blob, path)
+        sd = blob["state_dict"]
+        load_state(model, {**blob, "state_dict": {k: v for k, v in sd.items() if not k.startswith("locator.")}}, path)
         self.model = fuse_for_inference(model)
+        self.zoom: ZoomPipeline | None = None
+        if locator is not None:
+            load_state(locator, {**blob, "state_dict": {k[8:]: v for k, v in sd.items() if k.startswith("locator.")}},
+                       path)
+            try:
+                self.zoom = ZoomPipeline(self.model, fuse_for_inference(locator), self.input_size, zoom)
+            except (KeyError, TypeError, ValueError) as exc:
+                raise CheckpointError(f"checkpoint {path} has an unusable zoom config {zoom}: {exc}") from None
         self.variant = str(cfg.get("variant", "arm"))
         self.path = Path(path)
         self.metrics = blob["metrics"]
@@ -80,6 +203,8 @@ class LearnedSegmenter:
     def logits(self, rgb: np.ndarray, classes: slice = slice(None)) -> torch.Tensor:
         """(n_classes, H, W) logits at the frame's size (only `classes` are resized)."""
         rgb = check_rgb(rgb)
+        if self.zoom is not None:
+            return self.zoom.logits(rgb, classes)
         x = input_tensor(to_network_input(rgb, self.input_size)[None]).contiguous(memory_format=torch.channels_last)
         out = self.model(x)[:, classes].contiguous()  # plain layout: 8x faster to resize than channels-last
         if out.shape[-2:] != rgb.shape[:2]:

@@ -9,6 +9,13 @@ thin in the camera image and its edge needs the 1/1 features), two 3×3 convs.
 Head: 1×1 conv to one logit per class and pixel (default two: the arm, and the robot,
 whose mask lets the motion trigger ignore what the robot occludes).
 
+`out_scale` > 1 (off by default and in the shipped nets): the logits come at `out_scale`
+× the input size — the head's logits upsampled bilinearly plus a sub-pixel correction, a
+1×1 conv to `out_scale`² logits per class and pixel, pixel-shuffled (Shi et al. 2016).
+The correction starts at zero, so a net fine-tuned from one without it starts from the
+same output. Trained on full-resolution labels it did not help the forearm net (zeroing
+the trained correction gave the same validation Dice; MODEL_CARD.md).
+
 `width` multiplies every channel count (1.0 = the paper's network, 23–30 M parameters;
 the CPU default is slimmer). Batch norm after every conv (VGG16-BN), which lets the
 net train from scratch on a few thousand renders. Input sides must be multiples of 32.
@@ -41,13 +48,16 @@ def scaled_channels(width: float) -> list[int]:
 
 
 class UNetVGG16(nn.Module):
-    """x: (N, 3, H, W) float, centred (pixel/255 − 0.5) → (N, n_classes, H, W) logits."""
+    """x: (N, 3, H, W) float, centred (pixel/255 − 0.5) → (N, n_classes, s·H, s·W) logits (s = out_scale)."""
 
-    def __init__(self, width: float = 1.0, n_classes: int = 2, in_channels: int = 3) -> None:
+    def __init__(self, width: float = 1.0, n_classes: int = 2, in_channels: int = 3, out_scale: int = 1) -> None:
         super().__init__()
         if n_classes < 1:
             raise ValueError(f"n_classes must be >= 1, got {n_classes}")
+        if int(out_scale) != out_scale or out_scale < 1:
+            raise ValueError(f"out_scale must be a positive integer, got {out_scale!r}")
         self.width = float(width)
+        self.out_scale = int(out_scale)
         chans = scaled_channels(width)
         self.encoder = nn.ModuleList()
         c_prev = in_channels
@@ -65,6 +75,10 @@ class UNetVGG16(nn.Module):
             self.decoder.append(nn.Sequential(*_conv_bn_relu(c_up + c_skip, c_skip), *_conv_bn_relu(c_skip, c_skip)))
             c_up = c_skip
         self.head = nn.Conv2d(chans[0], n_classes, 1)
+        if self.out_scale > 1:
+            self.head_sub = nn.Conv2d(chans[0], n_classes * self.out_scale ** 2, 1)
+            nn.init.zeros_(self.head_sub.weight)
+            nn.init.zeros_(self.head_sub.bias)
 
     def init_head_bias(self, prior: list[float]) -> None:
         """Start each class at its pixel prior (logit log(π/(1−π)), Lin et al. 2017): the
@@ -85,7 +99,11 @@ class UNetVGG16(nn.Module):
         for block, skip in zip(self.decoder, reversed(skips)):
             x = nn.functional.interpolate(x, scale_factor=2.0, mode="nearest")
             x = block(torch.cat([x, skip], dim=1))
-        return self.head(x)
+        if self.out_scale == 1:
+            return self.head(x)
+        s = self.out_scale
+        coarse = nn.functional.interpolate(self.head(x), scale_factor=float(s), mode="bilinear", align_corners=False)
+        return coarse + nn.functional.pixel_shuffle(self.head_sub(x), s)
 
 
 def count_parameters(model: nn.Module) -> int:

@@ -53,6 +53,7 @@ class LabelledFrame(NamedTuple):
     rgb: np.ndarray  # (H, W, 3) uint8 with sensor noise
     arm: np.ndarray  # (H, W) bool: the variant's target (whole arm, or forearm)
     robot: np.ndarray  # (H, W) bool: robot, holder and probe
+    skin: np.ndarray | None = None  # (H, W) bool: all visible skin (the whole arm, for either variant)
 
 
 @dataclass(frozen=True)
@@ -330,14 +331,13 @@ class ArmSceneRenderer:
         """Render the current state (no redraw): RGB with sensor noise + labels."""
         rgb, depth = self._renderer.render(self.data, "kinect")
         seg = self._camera.render_segmentation(self.data)
-        arm = seg == SEG_CLASSES["arm"]
-        if self.config.variant == "forearm":
-            arm &= self._distal_of_tape(depth)
+        skin = seg == SEG_CLASSES["arm"]
+        arm = skin & self._distal_of_tape(depth) if self.config.variant == "forearm" else skin
         a = int(round(self._camera.config.rgb_noise * np.sqrt(3.0)))
         if a > 0:
             noisy = rgb.astype(np.int16) + rng.integers(-a, a + 1, size=rgb.shape, dtype=np.int16)
             rgb = np.clip(noisy, 0, 255).astype(np.uint8)
-        return LabelledFrame(rgb, arm, seg == SEG_CLASSES["robot"])
+        return LabelledFrame(rgb, arm, seg == SEG_CLASSES["robot"], skin)
 
     def _distal_of_tape(self, depth: np.ndarray) -> np.ndarray:
         """Pixels whose exact 3D point lies distal to the tape station (phantom x)."""

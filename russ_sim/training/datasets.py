@@ -40,6 +40,18 @@ class ArmDataset(NamedTuple):
         return np.unpackbits(self.labels_packed[i], axis=-1, count=W).astype(bool)
 
 
+class FrameDataset(NamedTuple):
+    """Frames at the camera's resolution (for nets that crop or zoom themselves)."""
+
+    rgb: np.ndarray  # (N, H, W, 3) uint8, with sensor noise
+    labels_packed: np.ndarray  # (N, 3, H, ceil(W/8)) uint8, np.packbits of target, robot, all skin
+    full_size: tuple[int, int]  # (W, H)
+
+    def labels(self, i: int) -> np.ndarray:
+        """(3, H, W) bool masks (the variant's target, robot, all visible skin) of sample i."""
+        return np.unpackbits(self.labels_packed[i], axis=-1, count=self.full_size[0]).astype(bool)
+
+
 class BModeDataset(NamedTuple):
     images: np.ndarray  # (N, 550, 375) uint8
     masks: np.ndarray  # (N, 550, 375) bool
@@ -103,6 +115,32 @@ def render_arm_dataset(variant: str, n: int, seed: int, input_size: tuple[int, i
         _write_atomic_dir(folder, {"inputs": inputs, "targets": targets, "labels": packed}, meta)
     return ArmDataset(np.load(folder / "inputs.npy"), np.load(folder / "targets.npy"),
                       np.load(folder / "labels.npy"), tuple(meta["full_size"]))
+
+
+def render_frame_dataset(variant: str, n: int, seed: int, cache: Path = DEFAULT_CACHE,
+                         progress: bool = True) -> FrameDataset:
+    """n domain-randomised frames of `variant` from seed `seed` at the camera's resolution
+    (cached). Same frames as `render_arm_dataset` with the same seed."""
+    from russ_sim.training.arm_scenes import ArmSceneConfig, ArmSceneRenderer
+
+    cfg = ArmSceneConfig(variant=variant)
+    meta = {"version": DATASET_VERSION, "kind": "arm_frames", "variant": variant, "n": int(n), "seed": int(seed),
+            "full_size": [cfg.width, cfg.height], "scene": cfg.__dict__}
+    folder = Path(cache) / f"{variant}_frames_n{n}_seed{seed}"
+    if not _cached(folder, meta):
+        rgb = np.empty((n, cfg.height, cfg.width, 3), dtype=np.uint8)
+        packed = np.empty((n, 3, cfg.height, (cfg.width + 7) // 8), dtype=np.uint8)
+        renderer = ArmSceneRenderer(cfg)
+        rng = np.random.default_rng(seed)
+        try:
+            for i in tqdm(range(n), desc=f"render {variant} frames (seed {seed})", disable=not progress, unit="img"):
+                f = renderer.sample(rng)
+                rgb[i] = f.rgb
+                packed[i] = np.packbits(np.stack([f.arm, f.robot, f.skin]), axis=-1)
+        finally:
+            renderer.close()
+        _write_atomic_dir(folder, {"rgb": rgb, "labels": packed}, meta)
+    return FrameDataset(np.load(folder / "rgb.npy"), np.load(folder / "labels.npy"), tuple(meta["full_size"]))
 
 
 def render_bmode_dataset(n_sweeps: int, frames_per_sweep: int, seed: int, cache: Path = DEFAULT_CACHE,

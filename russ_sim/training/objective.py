@@ -54,6 +54,21 @@ class PlateauSchedule:
         return float(self.optimizer.param_groups[0]["lr"])
 
 
+class CosineSchedule:
+    """lr from its start value down to `min_lr` along a half cosine over `total` iterations."""
+
+    def __init__(self, optimizer: torch.optim.Optimizer, total: int, min_lr: float = 1e-5) -> None:
+        self.optimizer = optimizer
+        self.scheduler = torch.optim.lr_scheduler.CosineAnnealingLR(optimizer, T_max=max(1, total), eta_min=min_lr)
+
+    def step(self, loss: float) -> None:  # same call as PlateauSchedule; the loss is not needed
+        self.scheduler.step()
+
+    @property
+    def lr(self) -> float:
+        return float(self.optimizer.param_groups[0]["lr"])
+
+
 def augment(x: torch.Tensor, y: torch.Tensor, gen: torch.Generator, vflip_p: float = 0.2,
             brightness: float = 0.25, contrast: float = 0.25) -> tuple[torch.Tensor, torch.Tensor]:
     """Random horizontal (p = 0.5) / vertical flips of image and target together, and a
