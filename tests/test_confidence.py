@@ -280,13 +280,15 @@ def test_restriction_after_a_sweep_equals_the_restricted_residual(W):
     assert np.allclose(cheap, full, rtol=0, atol=1e-12 * np.abs(full).max())
 
 
+@pytest.mark.parametrize("backward, seed", [(True, 11), (False, 12)])
 @pytest.mark.parametrize("W, add", [(10, True), (11, True), (10, False), (11, False)])
-def test_backward_sweep_with_just_in_time_prolongation(W, add):
-    # relax_strips_corrected must equal the plain sequence: x (+)= P xc, backward sweep.
+def test_sweep_with_just_in_time_prolongation(W, add, backward, seed):
+    # relax_strips_corrected (backward) / relax_strips_corrected_forward must equal the plain
+    # sequence: x (+)= P xc, then the sweep in that direction.
     from russ_sim.sensors import _confidence_mg as mg
 
-    C, S, E, SE, NE, _ = _random_stencil(15, W, seed=11)
-    rng = np.random.default_rng(6)
+    C, S, E, SE, NE, _ = _random_stencil(15, W, seed=seed)
+    rng = np.random.default_rng(seed - 5)
     b = rng.normal(size=C.shape)
     h = mg.Hierarchy(C, S, E, SE, NE)
     L = h.ws.lists
@@ -296,31 +298,12 @@ def test_backward_sweep_with_just_in_time_prolongation(W, add):
     y0, y1 = np.empty(C.shape[1]), np.empty(C.shape[1])
     ref = x0.copy()
     mg._prolong_add(xc, pw, pe, ref)
-    mg.relax_strips(C, S, E, SE, NE, cp, inv, f, b, ref, True, y0, y1)
+    mg.relax_strips(C, S, E, SE, NE, cp, inv, f, b, ref, backward, y0, y1)
     x = x0.copy() if add else np.full(C.shape, np.nan)  # without add, x need not be set
-    mg.relax_strips_corrected(C, S, E, SE, NE, cp, inv, f, b, x, xc, pw, pe, add, y0, y1)
-    assert np.allclose(x, ref, rtol=1e-12, atol=1e-12)
-
-
-@pytest.mark.parametrize("W, add", [(10, True), (11, True), (10, False), (11, False)])
-def test_forward_sweep_with_just_in_time_prolongation(W, add):
-    # relax_strips_corrected_forward must equal the plain sequence: x (+)= P xc, forward sweep.
-    from russ_sim.sensors import _confidence_mg as mg
-
-    C, S, E, SE, NE, _ = _random_stencil(15, W, seed=12)
-    rng = np.random.default_rng(7)
-    b = rng.normal(size=C.shape)
-    h = mg.Hierarchy(C, S, E, SE, NE)
-    L = h.ws.lists
-    cp, inv, f, pw, pe = L["cp"][0], L["inv"][0], L["f"][0], L["pw"][0], L["pe"][0]
-    xc = rng.normal(size=((W + 1) // 2, C.shape[1]))
-    x0 = rng.normal(size=C.shape) if add else np.zeros(C.shape)
-    y0, y1 = np.empty(C.shape[1]), np.empty(C.shape[1])
-    ref = x0.copy()
-    mg._prolong_add(xc, pw, pe, ref)
-    mg.relax_strips(C, S, E, SE, NE, cp, inv, f, b, ref, False, y0, y1)
-    x = x0.copy() if add else np.full(C.shape, np.nan)  # without add, x need not be set
-    mg.relax_strips_corrected_forward(C, S, E, SE, NE, cp, inv, f, b, x, xc, add, y0, y1)
+    if backward:
+        mg.relax_strips_corrected(C, S, E, SE, NE, cp, inv, f, b, x, xc, pw, pe, add, y0, y1)
+    else:
+        mg.relax_strips_corrected_forward(C, S, E, SE, NE, cp, inv, f, b, x, xc, add, y0, y1)
     assert np.allclose(x, ref, rtol=1e-12, atol=1e-12)
 
 
