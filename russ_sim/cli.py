@@ -131,6 +131,11 @@ def cmd_train_bmode(args: argparse.Namespace) -> int:
     return 0
 
 
+def _precision_arg(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("--precision", choices=("auto", "fp32", "bf16"), default="auto",
+                        help="network inference precision (auto: bf16 on CPUs with AMX tiles, else fp32)")
+
+
 def cmd_eval_seg(args: argparse.Namespace) -> int:
     import torch
 
@@ -138,15 +143,19 @@ def cmd_eval_seg(args: argparse.Namespace) -> int:
 
     torch.set_num_threads(args.threads)
     backends = tuple(args.backends.split(","))
-    results = [evaluate_segmentation(v, args.n, args.seed + k, backends, progress=not args.quiet)
+    results = [evaluate_segmentation(v, args.n, args.seed + k, backends, progress=not args.quiet,
+                                     precision=args.precision)
                for k, v in enumerate(args.variants.split(","))]
     if "arm" in args.variants.split(",") and args.n_default > 0:  # the env's own look (no randomisation)
         results.append(evaluate_segmentation("arm", args.n_default, args.seed + 10, backends, progress=not args.quiet,
-                                             randomize_look=False))
+                                             randomize_look=False, precision=args.precision))
     full = [time_full_width(tuple(results[0]["backends"].get("learned", {}).get("input_size", (256, 192)))),
             time_full_width((512, 512))]
+    from russ_sim.perception.precision import inference_dtype
+
     print(f"\nTable I (held-out renders, Dice at the camera's {results[0]['frame_size'][0]}x"
-          f"{results[0]['frame_size'][1]}; ms per image incl. resizing, {args.threads} CPU thread(s))")
+          f"{results[0]['frame_size'][1]}; ms per image incl. resizing, {args.threads} CPU thread(s), learned net in "
+          f"{str(inference_dtype(args.precision)).removeprefix('torch.')})")
     print(f"  {'dataset':<22} {'backend':<10} {'Dice':>17} {'occluded':>9} {'min':>6} {'ms/image':>9}  samples (occluded)")
     for r in results:
         name = f"{r['variant']} ({'randomised' if r['randomized'] else 'default look'})"
@@ -170,7 +179,7 @@ def cmd_eval_bmode(args: argparse.Namespace) -> int:
     from russ_sim.training.evaluate import evaluate_vessel
 
     torch.set_num_threads(args.threads)
-    r = evaluate_vessel(args.sweeps, 25, args.seed, progress=not args.quiet)
+    r = evaluate_vessel(args.sweeps, 25, args.seed, progress=not args.quiet, precision=args.precision)
     print(f"\nB-mode vessel U-Net on held-out sweeps ({r['n_sweeps']} sweeps, {r['n_frames']} frames, seed {r['seed']}, "
           f"unseen scatterer seeds):")
     print(f"  centroid error: median {r['centroid_error_median_mm']:.3f} mm, p90 {r['centroid_error_p90_mm']:.3f} mm, "
@@ -197,7 +206,8 @@ def cmd_eval_trigger(args: argparse.Namespace) -> int:
     except ValueError as exc:
         raise SystemExit(f"russ-sim eval-trigger: {exc}") from None
     # The oracle reads the ground truth of the scenario's own scene, so the runner makes it.
-    seg = None if args.backend == "oracle" else load_arm_segmenter("arm", args.backend)
+    seg = None if args.backend == "oracle" else load_arm_segmenter(
+        "arm", args.backend, **({"precision": args.precision} if args.backend == "learned" else {}))
     runs = trigger_scenarios(seg, cfg, static_s=args.static_s, seed=args.seed, progress=not args.quiet)
     fps = 30.0
     print(f"\nMotion trigger ({args.backend} masks, mode {cfg.mode}, j = {cfg.lag_frames} frames, T_dice = "
@@ -351,6 +361,7 @@ def main(argv: list[str] | None = None) -> int:
     es.add_argument("--threads", type=int, default=1, help="torch CPU threads for the timing (default 1)")
     es.add_argument("--out", default=None, help="JSON file for the results")
     es.add_argument("--quiet", action="store_true")
+    _precision_arg(es)
     es.set_defaults(func=cmd_eval_seg)
 
     eb = sub.add_parser("eval-bmode", help="vessel centroid error of the B-mode U-Net on held-out sweeps")
@@ -359,6 +370,7 @@ def main(argv: list[str] | None = None) -> int:
     eb.add_argument("--threads", type=int, default=1)
     eb.add_argument("--out", default=None)
     eb.add_argument("--quiet", action="store_true")
+    _precision_arg(eb)
     eb.set_defaults(func=cmd_eval_bmode)
 
     et = sub.add_parser("eval-trigger", help="motion trigger: no stop on a static scene, stop on 5 mm / 3 deg moves")
@@ -371,6 +383,7 @@ def main(argv: list[str] | None = None) -> int:
     et.add_argument("--threads", type=int, default=1)
     et.add_argument("--out", default=None)
     et.add_argument("--quiet", action="store_true")
+    _precision_arg(et)
     et.set_defaults(func=cmd_eval_trigger)
 
     args = ap.parse_args(argv)

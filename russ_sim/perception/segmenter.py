@@ -27,6 +27,7 @@ import numpy as np
 import torch
 
 from russ_sim.perception.checkpoint import WEIGHTS_DIR, CheckpointError, load_state, read_checkpoint
+from russ_sim.perception.precision import inference_dtype
 from russ_sim.perception.unet_vgg16 import UNetVGG16, fuse_for_inference
 
 VARIANTS = ("arm", "forearm")
@@ -135,17 +136,19 @@ class ZoomPipeline:
     """Locator net → window → main net → logits at the frame's size (see the module doc).
     Both nets must be in eval mode; `zoom` is the checkpoint's arch_config["zoom"]."""
 
-    def __init__(self, main: torch.nn.Module, locator: torch.nn.Module, crop_size: tuple[int, int], zoom: dict) -> None:
+    def __init__(self, main: torch.nn.Module, locator: torch.nn.Module, crop_size: tuple[int, int], zoom: dict,
+                 dtype: torch.dtype = torch.float32) -> None:
         self.main, self.locator = main, locator
+        self.dtype = dtype
         self.crop_size = tuple(crop_size)
         self.locator_size = tuple(int(v) for v in zoom["locator_input"])
         self.ref_width = int(zoom["ref_width"])
         self.margin = int(zoom["margin"])
         self.min_share = float(zoom["min_share"])
 
-    @staticmethod
-    def _run(net: torch.nn.Module, image: np.ndarray) -> torch.Tensor:
-        return net(input_tensor(image[None]).contiguous(memory_format=torch.channels_last))[0]
+    def _run(self, net: torch.nn.Module, image: np.ndarray) -> torch.Tensor:
+        x = input_tensor(image[None]).to(self.dtype).contiguous(memory_format=torch.channels_last)
+        return net(x)[0].float()
 
     @torch.inference_mode()
     def window(self, rgb: np.ndarray) -> ZoomWindow:
@@ -172,7 +175,8 @@ class ZoomPipeline:
 class LearnedSegmenter:
     """UNet-VGG16 from a checkpoint. Call with an RGB frame → bool arm mask of its size."""
 
-    def __init__(self, path: Path) -> None:
+    def __init__(self, path: Path, precision: str = "auto") -> None:
+        self.dtype = inference_dtype(precision)  # bf16 on CPUs with AMX tiles (see precision.py)
         blob = read_checkpoint(path, "unet_vgg16")
         cfg = blob["arch_config"]
         zoom = cfg.get("zoom")
@@ -185,13 +189,14 @@ class LearnedSegmenter:
             raise CheckpointError(f"checkpoint {path} has an unusable arch_config {cfg}: {exc}") from None
         sd = blob["state_dict"]
         load_state(model, {**blob, "state_dict": {k: v for k, v in sd.items() if not k.startswith("locator.")}}, path)
-        self.model = fuse_for_inference(model)
+        self.model = fuse_for_inference(model).to(self.dtype)
         self.zoom: ZoomPipeline | None = None
         if locator is not None:
             load_state(locator, {**blob, "state_dict": {k[8:]: v for k, v in sd.items() if k.startswith("locator.")}},
                        path)
             try:
-                self.zoom = ZoomPipeline(self.model, fuse_for_inference(locator), self.input_size, zoom)
+                self.zoom = ZoomPipeline(self.model, fuse_for_inference(locator).to(self.dtype), self.input_size, zoom,
+                                         self.dtype)
             except (KeyError, TypeError, ValueError) as exc:
                 raise CheckpointError(f"checkpoint {path} has an unusable zoom config {zoom}: {exc}") from None
         self.variant = str(cfg.get("variant", "arm"))
@@ -205,8 +210,9 @@ class LearnedSegmenter:
         rgb = check_rgb(rgb)
         if self.zoom is not None:
             return self.zoom.logits(rgb, classes)
-        x = input_tensor(to_network_input(rgb, self.input_size)[None]).contiguous(memory_format=torch.channels_last)
-        out = self.model(x)[:, classes].contiguous()  # plain layout: 8x faster to resize than channels-last
+        x = input_tensor(to_network_input(rgb, self.input_size)[None]).to(self.dtype)
+        x = x.contiguous(memory_format=torch.channels_last)
+        out = self.model(x)[:, classes].float().contiguous()  # plain layout: 8x faster to resize than channels-last
         if out.shape[-2:] != rgb.shape[:2]:
             out = torch.nn.functional.interpolate(out, size=rgb.shape[:2], mode="bilinear", align_corners=False)
         return out[0]
@@ -275,20 +281,23 @@ Segmenter = Callable[[np.ndarray], np.ndarray]
 
 
 def load_arm_segmenter(variant: str = "arm", backend: str = "learned", *, weights: str | Path | None = None,
-                       camera=None, data=None) -> LearnedSegmenter | ThresholdSegmenter | OracleSegmenter:
+                       camera=None, data=None, precision: str = "auto"
+                       ) -> LearnedSegmenter | ThresholdSegmenter | OracleSegmenter:
     """A callable RGB (H×W×3 uint8, any size) → bool H×W mask of the arm (variant "arm")
     or of the forearm distal to the elbow tape (variant "forearm"). Its `masks(rgb)`
     also gives the robot mask where the backend has one.
 
     weights: a checkpoint path for backend "learned" (default: the shipped one of the
     variant). camera, data: the RGBDCamera and MjData the "oracle" backend reads.
+    precision: "auto" (bf16 on CPUs with AMX tiles, else fp32), "fp32" or "bf16"
+    (backend "learned"; see perception.precision).
     """
     if variant not in VARIANTS:
         raise ValueError(f"variant must be one of {VARIANTS}, got {variant!r}")
     if backend not in BACKENDS:
         raise ValueError(f"backend must be one of {BACKENDS}, got {backend!r}")
     if backend == "learned":
-        seg = LearnedSegmenter(Path(weights) if weights is not None else SHIPPED_WEIGHTS[variant])
+        seg = LearnedSegmenter(Path(weights) if weights is not None else SHIPPED_WEIGHTS[variant], precision)
         if seg.variant != variant:
             raise CheckpointError(f"checkpoint {seg.path} is for variant {seg.variant!r}, asked for {variant!r}")
         return seg

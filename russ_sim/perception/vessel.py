@@ -16,6 +16,7 @@ import torch
 
 from russ_sim.perception.bmode_unet import BModeUNet
 from russ_sim.perception.checkpoint import WEIGHTS_DIR, CheckpointError, load_state, read_checkpoint
+from russ_sim.perception.precision import inference_dtype
 
 SHIPPED_VESSEL_WEIGHTS = WEIGHTS_DIR / "bmode_unet_vessel.pt"
 
@@ -56,7 +57,8 @@ def vessel_centroid(mask: np.ndarray) -> tuple[float, float] | None:
 
 
 class VesselSegmenter:
-    def __init__(self, path: Path) -> None:
+    def __init__(self, path: Path, precision: str = "auto") -> None:
+        self.dtype = inference_dtype(precision)  # bf16 on CPUs with AMX tiles (see precision.py)
         blob = read_checkpoint(path, "bmode_unet")
         cfg = blob["arch_config"]
         try:
@@ -65,16 +67,19 @@ class VesselSegmenter:
         except (KeyError, TypeError, ValueError) as exc:
             raise CheckpointError(f"checkpoint {path} has an unusable arch_config {cfg}: {exc}") from None
         load_state(model, blob, path)
-        self.model = model.eval()
+        self.model = model.eval().to(self.dtype)
         self.path = Path(path)
         self.metrics = blob["metrics"]
         self.train_config = blob["train_config"]
+
+    def _run(self, image: np.ndarray) -> torch.Tensor:
+        return self.model(bmode_tensor(bmode_input(image, self.input_size)[None]).to(self.dtype)).float()
 
     @torch.inference_mode()
     def logits(self, image: np.ndarray) -> torch.Tensor:
         """(H, W) logit map at the frame's size."""
         image = check_bmode(image)
-        out = self.model(bmode_tensor(bmode_input(image, self.input_size)[None]))
+        out = self._run(image)
         if out.shape[-2:] != image.shape:
             out = torch.nn.functional.interpolate(out, size=image.shape, mode="bilinear", align_corners=False)
         return out[0, 0]
@@ -94,7 +99,7 @@ class VesselSegmenter:
         if stride == 1:
             return self(image)
         H, W = image.shape
-        out = self.model(bmode_tensor(bmode_input(image, self.input_size)[None]))
+        out = self._run(image)
         rows = np.arange(0, H, stride) + (stride - 1) / 2
         cols = np.arange(0, W, stride) + (stride - 1) / 2
         # grid_sample's normalised coordinates with align_corners=False: the same bilinear
@@ -106,6 +111,7 @@ class VesselSegmenter:
         return largest_blob((z[0, 0] > 0).numpy())
 
 
-def load_vessel_segmenter(weights: str | Path | None = None) -> VesselSegmenter:
-    """The shipped B-mode vessel U-Net (or the checkpoint at `weights`)."""
-    return VesselSegmenter(Path(weights) if weights is not None else SHIPPED_VESSEL_WEIGHTS)
+def load_vessel_segmenter(weights: str | Path | None = None, precision: str = "auto") -> VesselSegmenter:
+    """The shipped B-mode vessel U-Net (or the checkpoint at `weights`); precision as
+    in perception.precision ("auto": bf16 on CPUs with AMX tiles, else fp32)."""
+    return VesselSegmenter(Path(weights) if weights is not None else SHIPPED_VESSEL_WEIGHTS, precision)

@@ -1,19 +1,48 @@
-"""Compiled depth model of the RGB-D camera: one pass instead of ~10 NumPy temporaries."""
+"""Compiled depth and colour noise of the RGB-D camera: one pass per image.
+
+The random draws come from a counter-based hash (SplitMix64 of a per-frame seed and the
+pixel index) inside the pass, not from a NumPy Generator: drawing a 512×384 frame's
+Gaussian and integer noise with `Generator` costs ~3 ms, more than the rest of the sensor
+model (measured). The per-frame seed is drawn from the caller's Generator, so a seeded
+episode stays reproducible. Gaussian values come from an inverse-CDF table of 2¹⁶
+equiprobable bins (`GAUSS_TABLE`): exact in distribution to the bin, tails cut at 4.3 σ.
+"""
 
 from __future__ import annotations
 
 import numpy as np
 from numba import njit
+from scipy.special import ndtri
+
+_GOLDEN = np.uint64(0x9E3779B97F4A7C15)
+
+
+def _inverse_normal_table(bits: int = 16) -> np.ndarray:
+    """Φ⁻¹ at the centres of 2**bits equiprobable bins."""
+    n = 1 << bits
+    return ndtri((np.arange(n) + 0.5) / n).astype(np.float32)
+
+
+GAUSS_TABLE = _inverse_normal_table()
+
+
+@njit(cache=True, inline="always")
+def _mix(x):
+    """SplitMix64 finaliser (Steele, Lea & Flood, OOPSLA 2014): a well-mixed 64-bit hash."""
+    x = (x ^ (x >> np.uint64(30))) * np.uint64(0xBF58476D1CE4E5B9)
+    x = (x ^ (x >> np.uint64(27))) * np.uint64(0x94D049BB133111EB)
+    return x ^ (x >> np.uint64(31))
 
 
 @njit(cache=True)
-def depth_model(true_depth, fov_mask, normals, sigma_1m, quantum, z_min, z_max, edge_threshold, out):
+def depth_model(true_depth, fov_mask, seed, table, sigma_1m, quantum, z_min, z_max, edge_threshold, out):
     """out = quantised(z + σ(z)·n) where valid, 0 elsewhere (FoV, range, depth edges).
 
-    normals: standard normal draws of the frame (same shape), or an empty array for no noise.
+    n: standard normal per pixel from the hash of (seed, pixel); sigma_1m = 0: no noise.
     """
     H, W = true_depth.shape
-    noisy = normals.shape[0] > 0
+    noisy = sigma_1m > 0
+    s = np.uint64(seed) * _GOLDEN
     for v in range(H):
         for u in range(W):
             z = true_depth[v, u]
@@ -33,18 +62,26 @@ def depth_model(true_depth, fov_mask, normals, sigma_1m, quantum, z_min, z_max, 
                 out[v, u] = 0.0
                 continue
             if noisy:
-                z = z + normals[v, u] * sigma_1m * z * z
+                h = _mix(s + np.uint64(v * W + u))
+                z = z + table[h >> np.uint64(48)] * sigma_1m * z * z
             if quantum > 0:
                 z = np.floor(z / quantum + 0.5) * quantum
             out[v, u] = z
 
 
 @njit(cache=True)
-def add_rgb_noise(rgb, noise, out):
-    """out = clip(rgb + noise, 0, 255) for uint8 rgb and int16 noise."""
+def add_rgb_noise(rgb, seed, a, out):
+    """out = clip(rgb + n, 0, 255), n uniform on the integers −a … a per channel value
+    (four 16-bit lanes of one hash per four values)."""
     flat_in = rgb.reshape(-1)
-    flat_n = noise.reshape(-1)
     flat_out = out.reshape(-1)
+    s = np.uint64(seed) * _GOLDEN
+    span = np.uint64(2 * a + 1)
+    h = np.uint64(0)
     for i in range(flat_in.shape[0]):
-        v = np.int16(flat_in[i]) + flat_n[i]
+        if i % 4 == 0:
+            h = _mix(s + np.uint64(i >> 2))
+        lane = (h >> np.uint64(16 * (i % 4))) & np.uint64(0xFFFF)
+        n = np.int16((lane * span) >> np.uint64(16)) - np.int16(a)  # bias < span / 2¹⁶
+        v = np.int16(flat_in[i]) + n
         flat_out[i] = np.uint8(min(max(v, 0), 255))

@@ -28,13 +28,12 @@ import mujoco
 import numpy as np
 
 from russ_sim.scene.render import RGBDRenderer
-from russ_sim.sensors._camera_kernel import add_rgb_noise, depth_model
+from russ_sim.sensors._camera_kernel import GAUSS_TABLE, add_rgb_noise, depth_model
 from russ_sim.transforms import make_transform
 
 # Segmentation classes of the ground-truth label image.
 SEG_CLASSES: dict[str, int] = {"background": 0, "arm": 1, "robot": 2, "table": 3, "board": 4}
 ROBOT_BODIES = ("base", "link1", "link2", "link3", "link4", "link5", "link6", "link7", "probe_holder", "us_probe")
-_NO_NOISE = np.zeros((0, 0), dtype=np.float32)
 MAX_SIZE = (2048, 1536)  # the Kinect colour mode this camera models
 _CV_FROM_MJ = np.diag([1.0, -1.0, -1.0])  # OpenCV camera axes from MuJoCo camera axes
 
@@ -173,10 +172,10 @@ class RGBDCamera:
     def sense_depth(self, true_depth: np.ndarray, rng: np.random.Generator) -> np.ndarray:
         """Apply the Kinect-like depth model to an exact depth image (m)."""
         c = self.config
-        noise = (rng.standard_normal(true_depth.shape, dtype=np.float32) if c.depth_noise and c.depth_sigma_1m > 0
-                 else _NO_NOISE)
+        sigma = c.depth_sigma_1m if c.depth_noise else 0.0
+        seed = int(rng.integers(2**63)) if sigma > 0 else 0  # the frame's draws (see _camera_kernel)
         out = np.empty(true_depth.shape, dtype=np.float32)
-        depth_model(np.ascontiguousarray(true_depth, dtype=np.float32), self._fov_mask, noise, c.depth_sigma_1m,
+        depth_model(np.ascontiguousarray(true_depth, dtype=np.float32), self._fov_mask, seed, GAUSS_TABLE, sigma,
                     c.depth_quantum, c.depth_range[0], c.depth_range[1], c.edge_threshold, out)
         return out
 
@@ -188,7 +187,7 @@ class RGBDCamera:
             # draw of 0.6 M values costs 6 ms; sensor noise this small is not told apart).
             a = int(round(self.config.rgb_noise * np.sqrt(3.0)))
             noisy = np.empty_like(rgb)
-            add_rgb_noise(rgb, rng.integers(-a, a + 1, size=rgb.shape, dtype=np.int16), noisy)
+            add_rgb_noise(rgb, int(rng.integers(2**63)), a, noisy)
             rgb = noisy
         depth = self.sense_depth(true_depth, rng)
         seg = self.render_segmentation(data) if segmentation else None

@@ -36,9 +36,11 @@ def _occluded(arm: np.ndarray, robot: np.ndarray, margin: int = 3) -> bool:
 
 
 def evaluate_segmentation(variant: str, n_images: int, seed: int, backends: tuple[str, ...] = ("learned", "threshold"),
-                          weights: str | None = None, progress: bool = True, randomize_look: bool = True) -> dict:
+                          weights: str | None = None, progress: bool = True, randomize_look: bool = True,
+                          precision: str = "auto") -> dict:
     """Dice mean/std and ms per image for each backend on `n_images` fresh renders
-    (randomize_look False: the default scene's look, only phantom and robot poses drawn)."""
+    (randomize_look False: the default scene's look, only phantom and robot poses drawn;
+    precision: the learned net's, see perception.precision)."""
     from tqdm import tqdm
 
     from russ_sim.perception.segmenter import load_arm_segmenter
@@ -46,7 +48,8 @@ def evaluate_segmentation(variant: str, n_images: int, seed: int, backends: tupl
 
     renderer = ArmSceneRenderer(ArmSceneConfig(variant=variant, randomize_look=randomize_look))
     rng = np.random.default_rng(seed)
-    segs = {b: load_arm_segmenter(variant, b, weights=weights if b == "learned" else None) for b in backends}
+    segs = {b: load_arm_segmenter(variant, b, weights=weights if b == "learned" else None,
+                                  **({"precision": precision} if b == "learned" else {})) for b in backends}
     scores = {b: [] for b in backends}
     times = {b: [] for b in backends}
     occluded = []
@@ -97,14 +100,14 @@ def time_full_width(input_size: tuple[int, int], repeats: int = 5, width: float 
 
 
 def evaluate_vessel(n_sweeps: int = 12, frames_per_sweep: int = 25, seed: int = 12, weights: str | None = None,
-                    progress: bool = True) -> dict:
+                    progress: bool = True, precision: str = "auto") -> dict:
     from russ_sim.perception.vessel import load_vessel_segmenter
     from russ_sim.training.datasets import render_bmode_dataset
     from russ_sim.training.train_bmode import MIN_VESSEL_PX, centroid_errors
 
     data = render_bmode_dataset(n_sweeps, frames_per_sweep, seed, progress=progress,
                                 probe_variants=((7, 60.0), (8, 58.0)))
-    seg = load_vessel_segmenter(weights)
+    seg = load_vessel_segmenter(weights, precision)
     preds, times = [], []
     for im in data.images:
         t0 = time.perf_counter()
