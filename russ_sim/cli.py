@@ -21,6 +21,7 @@ from pathlib import Path
 import numpy as np
 
 from russ_sim.atomic import write_json
+from russ_sim.threads import cpu_count
 
 
 def cmd_run(args: argparse.Namespace) -> int:
@@ -46,7 +47,8 @@ def cmd_run(args: argparse.Namespace) -> int:
     print(f"russ-sim run: task {config.name} (case {config.move_case}, {config.moves} move(s)), seed {args.seed}; "
           f"sensors: camera {config.control_hz / config.camera_every:.1f} fps, ultrasound "
           f"{config.control_hz / config.ultrasound_every:.0f} fps ...", flush=True)
-    res = run_episode(seed=args.seed, config=config, out_dir=out, progress=not args.quiet, record=not args.no_record)
+    res = run_episode(seed=args.seed, config=config, out_dir=out, progress=not args.quiet, record=not args.no_record,
+                      threads=args.threads)
     print_summary(res.summary)
     print(f"  wrote {out}/summary.json, episode.png, volume.nrrd (+ _vessel)" + ("" if args.no_record else ", episode.rrd"))
     return 0 if res.summary["sweep_complete"] else 1
@@ -296,6 +298,8 @@ def main(argv: list[str] | None = None) -> int:
     run.add_argument("--set", action="append", metavar="KEY=VALUE", help="override a TaskConfig field (repeatable)")
     run.add_argument("--no-record", action="store_true", help="skip the Rerun recording")
     run.add_argument("--quiet", action="store_true", help="no progress bar")
+    run.add_argument("--threads", type=int, default=cpu_count(),
+                     help=f"cores torch and numba may use (default: all, {cpu_count()} here)")
     run.set_defaults(func=cmd_run)
     sw = sub.add_parser("sweep", help="a paper experiment over many episodes (local pool or Ray), resumable, with a report")
     sw.add_argument("experiment", nargs="?", help="segmentation, icp-convergence, icp-crop, confidence, motion, stitching")

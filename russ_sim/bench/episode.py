@@ -65,18 +65,16 @@ def _segmenters(config: TaskConfig, env):
 
 def run_episode(seed: int = 0, config: TaskConfig | None = None, out_dir: Path | None = None,
                 progress: bool = True, record: bool = True, max_sim_s: float | None = None,
-                until=None) -> EpisodeResult:
+                until=None, threads: int = 1) -> EpisodeResult:
     """One episode of `config` from `seed`. max_sim_s cuts it short; `until(policy, env)` ends
-    it as soon as it returns True (a sweep that needs only part of the episode)."""
+    it as soon as it returns True (a sweep that needs only part of the episode). threads:
+    cores torch and numba may use (russ_sim.threads; 1 when episodes run side by side)."""
     from russ_sim.envs.scan_env import ScanEnv
     from russ_sim.policy import MotionAwarePolicy
-
-    import torch
+    from russ_sim.threads import set_compute_threads
 
     config = config or load_task("motion_aware_scan")
-    # One intra-op thread: the loop is sequential, and torch's spinning worker threads
-    # collapse (measured: 16 → 800 ms per B-mode frame) when anything else wants the cores.
-    torch.set_num_threads(1)
+    set_compute_threads(threads)
     wall0 = time.perf_counter()
     T_base_camera, he_residual, he_error = hand_eye(0, config.depth_noise)
     env = ScanEnv(config=config)
@@ -122,6 +120,7 @@ def run_episode(seed: int = 0, config: TaskConfig | None = None, out_dir: Path |
     log = {k: np.array(v) for k, v in trace.items()}
     summary = _summary(seed, config, env, policy, log, us_gt, sim_time, wall_loop, time.perf_counter() - wall0,
                        terminated)
+    summary["compute_threads"] = threads
     summary["hand_eye_residual_mm"] = 1e3 * he_residual
     summary["hand_eye_error_mm"] = 1e3 * he_error
     env.close()
@@ -355,7 +354,7 @@ def print_summary(s: dict) -> None:
         ("contact force while scanning", f"{s['force_mean_N']:.2f} ± {s['force_std_N']:.2f} N (max {s['force_max_N']:.2f} N)"),
         ("hand–eye residual / true error", f"{s['hand_eye_residual_mm']:.2f} / {s['hand_eye_error_mm']:.2f} mm"),
         ("sim time / wall time", f"{s['sim_time_s']:.1f} s / {s['wall_time_s']:.1f} s"),
-        ("real-time factor (episode loop)", f"{s['real_time_factor']:.2f}x"),
+        ("real-time factor (episode loop)", f"{s['real_time_factor']:.2f}x on {s.get('compute_threads', 1)} thread(s)"),
     ]
     width = max(len(r[0]) for r in rows)
     for k, v in rows:

@@ -24,8 +24,6 @@ def _median_ms(fn, repeats: int) -> float:
 
 
 def component_timings(repeats: int = 10) -> dict:
-    import torch
-
     from russ_sim.bench.episode import hand_eye
     from russ_sim.transforms import quat_to_rotvec
     from russ_sim.envs.scan_env import ScanEnv
@@ -34,7 +32,9 @@ def component_timings(repeats: int = 10) -> dict:
     from russ_sim.registration.ct import register_ct
     from russ_sim.sensors.confidence import confidence_map
 
-    torch.set_num_threads(1)
+    from russ_sim.threads import set_compute_threads
+
+    set_compute_threads(1)  # per-component figures are one core's
     env = ScanEnv("static_scan")
     obs, _ = env.reset(seed=0)
     m, d = env.model, env.data
@@ -90,14 +90,19 @@ def component_timings(repeats: int = 10) -> dict:
     return out
 
 
-def episode_real_time_factor(task: str = "motion_aware_scan", sim_s: float = 20.0, seed: int = 0) -> dict:
+def episode_real_time_factor(task: str = "motion_aware_scan", sim_s: float = 20.0, seed: int = 0,
+                             threads: int | None = None) -> dict:
     """The first `sim_s` of the main job's episode (hand–eye, registration, approach and
-    scanning at the task's sensor rates): simulated seconds per wall second of the loop."""
+    scanning at the task's sensor rates): simulated seconds per wall second of the loop,
+    on `threads` cores (default: all, as the main job runs)."""
     from russ_sim.bench.episode import run_episode
     from russ_sim.config import load_task
+    from russ_sim.threads import cpu_count
 
-    s = run_episode(seed=seed, config=load_task(task), progress=False, record=False, max_sim_s=sim_s).summary
-    return {"task": task, "sim_s": s["sim_time_s"], "real_time_factor": s["real_time_factor"]}
+    threads = cpu_count() if threads is None else threads
+    s = run_episode(seed=seed, config=load_task(task), progress=False, record=False, max_sim_s=sim_s,
+                    threads=threads).summary
+    return {"task": task, "sim_s": s["sim_time_s"], "real_time_factor": s["real_time_factor"], "threads": threads}
 
 
 def rate_budget(timings: dict, task: str = "motion_aware_scan") -> dict:

@@ -80,9 +80,9 @@ def _worker_init() -> None:
     # the workers, and Open3D's ICP gives the same result for the same seed single-threaded.
     os.environ["OMP_NUM_THREADS"] = "1"
     os.environ.setdefault("MUJOCO_GL", "egl")
-    import torch
+    from russ_sim.threads import set_compute_threads
 
-    torch.set_num_threads(1)
+    set_compute_threads(1)
 
 
 def run_one(experiment: str, spec: dict, tiny: bool) -> dict:

@@ -11,7 +11,7 @@ equiprobable bins (`GAUSS_TABLE`): exact in distribution to the bin, tails cut a
 from __future__ import annotations
 
 import numpy as np
-from numba import njit
+from numba import njit, prange
 from scipy.special import ndtri
 
 _GOLDEN = np.uint64(0x9E3779B97F4A7C15)
@@ -34,7 +34,7 @@ def _mix(x):
     return x ^ (x >> np.uint64(31))
 
 
-@njit(cache=True)
+@njit(cache=True, parallel=True)  # pixels are independent (the hash is per pixel): prange over rows
 def depth_model(true_depth, fov_mask, seed, table, sigma_1m, quantum, z_min, z_max, edge_threshold, out):
     """out = quantised(z + σ(z)·n) where valid, 0 elsewhere (FoV, range, depth edges).
 
@@ -43,7 +43,7 @@ def depth_model(true_depth, fov_mask, seed, table, sigma_1m, quantum, z_min, z_m
     H, W = true_depth.shape
     noisy = sigma_1m > 0
     s = np.uint64(seed) * _GOLDEN
-    for v in range(H):
+    for v in prange(H):
         for u in range(W):
             z = true_depth[v, u]
             ok = fov_mask[v, u] and z_min <= z <= z_max
@@ -69,19 +69,21 @@ def depth_model(true_depth, fov_mask, seed, table, sigma_1m, quantum, z_min, z_m
             out[v, u] = z
 
 
-@njit(cache=True)
+@njit(cache=True, parallel=True)
 def add_rgb_noise(rgb, seed, a, out):
     """out = clip(rgb + n, 0, 255), n uniform on the integers −a … a per channel value
-    (four 16-bit lanes of one hash per four values)."""
+    (four 16-bit lanes of one hash per four values; blocks of 4096 values in parallel)."""
     flat_in = rgb.reshape(-1)
     flat_out = out.reshape(-1)
     s = np.uint64(seed) * _GOLDEN
     span = np.uint64(2 * a + 1)
-    h = np.uint64(0)
-    for i in range(flat_in.shape[0]):
-        if i % 4 == 0:
-            h = _mix(s + np.uint64(i >> 2))
-        lane = (h >> np.uint64(16 * (i % 4))) & np.uint64(0xFFFF)
-        n = np.int16((lane * span) >> np.uint64(16)) - np.int16(a)  # bias < span / 2¹⁶
-        v = np.int16(flat_in[i]) + n
-        flat_out[i] = np.uint8(min(max(v, 0), 255))
+    n_all = flat_in.shape[0]
+    for blk in prange((n_all + 4095) // 4096):
+        h = np.uint64(0)
+        for i in range(blk * 4096, min(n_all, (blk + 1) * 4096)):
+            if i % 4 == 0:
+                h = _mix(s + np.uint64(i >> 2))
+            lane = (h >> np.uint64(16 * (i % 4))) & np.uint64(0xFFFF)
+            n = np.int16((lane * span) >> np.uint64(16)) - np.int16(a)  # bias < span / 2¹⁶
+            v = np.int16(flat_in[i]) + n
+            flat_out[i] = np.uint8(min(max(v, 0), 255))
