@@ -36,6 +36,12 @@ below (Dendy's black-box idea, coarsened in x only) is O(N) in setup and cycle.
     coarse space of the clusters (2 … 2000 nodes) at two nested thresholds, solved by
     their diagonals (measured, all clusters' exact Galerkin solve: the same iterations).
 
+  * storage: the hierarchy (every level's stencil, strip factors, interpolation weights
+    and cycle vectors) is float32 and the outer CG with its operator float64; the cycles
+    stream these arrays, so halving them gives 0.93× the time per frame (measured
+    interleaved against float64 on 13 frames), with the same iteration counts and the
+    same error against the exact map to 1e-4.
+
 Measured on 84 twin B-mode frames (550×375; probe pressed at random points along and
 across the arm, 1–8 N, tilted up to ±0.25 rad, i.e. partly uncoupled with shadows),
 against the exact map, worst frame: the previous scheme (K-cycle on level 2 only, backward
@@ -790,19 +796,24 @@ def _v_cycle(Cs, Ss, Es, SEs, NEs, cps, invs, fs, pws, pes, bs, xs, k0, b0, x0, 
     levels use bs[k], xs[k] (k > k0). pre: symmetric V(1,1) (forward sweep before the
     coarse correction, backward after); otherwise V(0,1), the forward sweep after only."""
     L = len(Cs)
-    for k in range(k0, L):
+    # level k0 is written out: b0, x0 may have another dtype than the lists (float64
+    # outer vectors, float32 hierarchy), and numba cannot hold both in one variable
+    if k0 == L - 1:  # one column: the chain solve is exact
+        _relax_column(Cs[k0], Ss[k0], Es[k0], SEs[k0], NEs[k0], cps[k0], invs[k0], b0, x0, 0, y0)
+        return
+    _down(Cs[k0], Ss[k0], Es[k0], SEs[k0], NEs[k0], cps[k0], invs[k0], fs[k0], pws[k0], pes[k0], b0, x0, bs[k0 + 1],
+          y0, y1, pre)
+    for k in range(k0 + 1, L):
         C, S, E, SE, NE = Cs[k], Ss[k], Es[k], SEs[k], NEs[k]
-        b = b0 if k == k0 else bs[k]
-        x = x0 if k == k0 else xs[k]
-        if k == L - 1:  # one column: the chain solve is exact
-            _relax_column(C, S, E, SE, NE, cps[k], invs[k], b, x, 0, y0)
+        if k == L - 1:
+            _relax_column(C, S, E, SE, NE, cps[k], invs[k], bs[k], xs[k], 0, y0)
             break
-        _down(C, S, E, SE, NE, cps[k], invs[k], fs[k], pws[k], pes[k], b, x, bs[k + 1], y0, y1, pre)
-    for k in range(L - 2, k0 - 1, -1):
+        _down(C, S, E, SE, NE, cps[k], invs[k], fs[k], pws[k], pes[k], bs[k], xs[k], bs[k + 1], y0, y1, pre)
+    for k in range(L - 2, k0, -1):
         C, S, E, SE, NE = Cs[k], Ss[k], Es[k], SEs[k], NEs[k]
-        b = b0 if k == k0 else bs[k]
-        x = x0 if k == k0 else xs[k]
-        _up(C, S, E, SE, NE, cps[k], invs[k], fs[k], pws[k], pes[k], b, x, xs[k + 1], y0, y1, pre)
+        _up(C, S, E, SE, NE, cps[k], invs[k], fs[k], pws[k], pes[k], bs[k], xs[k], xs[k + 1], y0, y1, pre)
+    _up(Cs[k0], Ss[k0], Es[k0], SEs[k0], NEs[k0], cps[k0], invs[k0], fs[k0], pws[k0], pes[k0], b0, x0, xs[k0 + 1],
+        y0, y1, pre)
 
 
 @njit(cache=True)
@@ -1132,21 +1143,27 @@ class Workspace:
     """Every level's arrays for one fine-grid shape (m columns × n rows), allocated once:
     fresh large arrays cost page faults on every frame (measured: several ms per frame)."""
 
-    def __init__(self, m: int, n: int):
+    def __init__(self, m: int, n: int, dtype=np.float64):
         self.shape = (m, n)
+        self.dtype = np.dtype(dtype)
         sizes = [m]
         while sizes[-1] > 1:
             sizes.append((sizes[-1] + 1) // 2)
         lists = {k: List() for k in ("C", "S", "E", "SE", "NE", "cp", "inv", "f", "pw", "pe", "b", "x")}
         for mk in sizes:
             for k in ("C", "S", "E", "SE", "NE", "pw", "pe", "b", "x"):
-                lists[k].append(np.zeros((mk, n)))
-            lists["cp"].append(np.zeros(n))
-            lists["inv"].append(np.zeros(n))
-            lists["f"].append(np.zeros((max(mk // 2, 1), STRIP_RECORD, n)))
+                lists[k].append(np.zeros((mk, n), dtype))
+            lists["cp"].append(np.zeros(n, dtype))
+            lists["inv"].append(np.zeros(n, dtype))
+            lists["f"].append(np.zeros((max(mk // 2, 1), STRIP_RECORD, n), dtype))
         self.lists = lists
+        # the outer iteration's operator, in float64 (the hierarchy's copy may be float32)
+        self.fine64 = (tuple(lists[k][0] for k in ("C", "S", "E", "SE", "NE")) if lists["C"][0].dtype == np.float64
+                       else tuple(np.zeros((m, n)) for _ in range(5)))
         self.y0, self.y1 = np.empty(n), np.empty(n)
-        self.scratch = np.empty((5, m, n + 2))  # edge weights and the weighted image (image_stencil)
+        # edge weights and the weighted image (image_stencil); float32: numpy's exp is twice
+        # as fast there, and a weight's relative rounding (6e-8) is far below the map's accuracy
+        self.scratch = np.empty((5, m, n + 2), np.float32)
         self._kscratch = {}  # level: the K-cycle's five vectors there (allocated on first use)
         self.rhs = np.empty((m, n))
         N = m * n
@@ -1161,13 +1178,12 @@ class Workspace:
 
     def kscratch(self, k: int) -> tuple:
         if k not in self._kscratch:
-            self._kscratch[k] = tuple(np.empty(self.lists["C"][k].shape) for _ in range(5))
+            self._kscratch[k] = tuple(np.empty(self.lists["C"][k].shape, self.dtype) for _ in range(5))
         return self._kscratch[k]
 
     def fine(self):
         """The finest level's stencil arrays (C, S, E, SE, NE) and the right-hand side."""
-        L = self.lists
-        return L["C"][0], L["S"][0], L["E"][0], L["SE"][0], L["NE"][0], self.rhs
+        return (*self.fine64, self.rhs)
 
 
 class Hierarchy:

@@ -49,6 +49,7 @@ EPSILON = 1e-5  # added to every weight (reference code: 10e-6)
 MAX_ITERATIONS = 200
 TOL = 1e-5  # default stopping residual of "fast", chosen on the error vs "exact" (see above)
 SYMMETRIC_BELOW = 1e-6  # tighter tolerances: V(1,1) cycles (better asymptotic rate, see _confidence_mg)
+HIERARCHY_DTYPE = np.float32  # the preconditioner's arrays (memory-bound cycles); the outer CG is float64
 METHODS = ("fast", "exact")
 
 
@@ -188,7 +189,7 @@ def _workspace(W: int, n: int) -> mg.Workspace:
     if ws is None:
         if len(cache) >= 4:  # a few image shapes at most in practice; bound the memory
             cache.clear()
-        ws = cache[(W, n)] = mg.Workspace(W, n)
+        ws = cache[(W, n)] = mg.Workspace(W, n, HIERARCHY_DTYPE)
     return ws
 
 
@@ -235,7 +236,9 @@ def _pcg(ws: mg.Workspace, tol: float, x0: np.ndarray | None, k_levels: tuple | 
     x = np.zeros_like(b) if x0 is None else np.array(x0.T, dtype=np.float64, order="C")
     if x0 is not None:  # the cycle has no pre-smoothing: take the start's rough error off first
         hierarchy.smooth(b, x)
-    mg.residual(C, S, E, SE, NE, b, x, r)
+        mg.residual(C, S, E, SE, NE, b, x, r)
+    else:
+        r[:] = b
     stop = tol * tol * _dot(b, b)
     if _dot(r, r) <= stop:
         return x.T, 0
