@@ -311,3 +311,35 @@ def test_trigger_logic_on_synthetic_masks():
     moved = np.roll(arm, 6, axis=0)
     checks = [trig.update_masks(moved, robot) for _ in range(2)]
     assert checks[0].below and not checks[0].triggered and checks[1].triggered
+
+
+def test_trigger_scores_equal_the_whole_frame_computation():
+    """The trigger works on the window around the arm masks; its scores must be those of
+    Eq. 6 over the whole frame, with the robot occlusion dilated on the whole frame."""
+    from russ_sim.perception.motion import fuzzy_dice, occlusion_mask
+
+    rng = np.random.default_rng(3)
+    cfg = MotionTriggerConfig(lag_frames=2, average_frames=2, consecutive=2)
+    trig = MotionTrigger(lambda rgb: None, cfg)
+    H, W = 96, 128
+    margin = int(round(cfg.robot_margin * W))
+    frames = []
+    for k in range(8):
+        arm = np.zeros((H, W), bool)
+        y0, x0 = 40 + rng.integers(-3, 4), 30 + rng.integers(-3, 4)
+        arm[y0:y0 + 14, x0:x0 + 60] = True
+        robot = np.zeros_like(arm)
+        rx = 10 + 12 * k  # the robot sweeps across, sometimes just outside the arm's box
+        robot[5:y0 - 2, rx:rx + 8] = True
+        arm &= ~robot
+        frames.append((arm, robot))
+        check = trig.update_masks(arm, robot)
+        if k < 3:
+            continue
+        ref, cur = frames[k - 3:k - 1], frames[k - 1:k + 1]
+        visible = ~occlusion_mask([r for _, r in ref + cur], margin)
+        ref_v = np.mean([a for a, _ in ref], axis=0, dtype=np.float32) * visible
+        cur_v = np.mean([a for a, _ in cur], axis=0, dtype=np.float32) * visible
+        assert check.dice == pytest.approx(fuzzy_dice(ref_v, cur_v), abs=1e-12)
+        assert check.dice_min_segment == pytest.approx(segment_dice(ref_v, cur_v, cfg.segments, cfg.min_fill),
+                                                       abs=1e-9)

@@ -81,10 +81,23 @@ def occlusion_mask(robot_masks: list[np.ndarray | None], margin_px: int) -> np.n
     if not masks:
         return None
     occ = np.logical_or.reduce(masks).astype(np.uint8)
-    if margin_px > 0:
+    if margin_px > 0 and occ.size:
         k = 2 * margin_px + 1
         occ = cv2.dilate(occ, cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (k, k)))
     return occ.astype(bool)
+
+
+def _window(masks: list[np.ndarray], margin: int) -> tuple[slice, slice]:
+    """The bounding box of every set pixel of `masks`, grown by `margin` (clipped to the
+    frame); an empty box if no pixel is set."""
+    any_set = np.logical_or.reduce(masks)
+    rows = np.flatnonzero(any_set.any(axis=1))
+    if rows.size == 0:
+        return slice(0, 0), slice(0, 0)
+    cols = np.flatnonzero(any_set.any(axis=0))
+    H, W = any_set.shape
+    return (slice(max(rows[0] - margin, 0), min(rows[-1] + margin + 1, H)),
+            slice(max(cols[0] - margin, 0), min(cols[-1] + margin + 1, W)))
 
 
 def fuzzy_dice(a: np.ndarray, b: np.ndarray) -> float:
@@ -161,8 +174,15 @@ class MotionTrigger:
             return MotionCheck(self._frame, float("nan"), float("nan"), False, False)
         frames = list(self._history)
         ref_frames, cur_frames = frames[:c.average_frames], frames[-c.average_frames:]
-        occ = occlusion_mask([r for _, r in ref_frames + cur_frames], int(round(c.robot_margin * arm.shape[1])))
-        visible = ~occ if occ is not None else np.ones(arm.shape, dtype=bool)
+        margin = int(round(c.robot_margin * arm.shape[1]))
+        # Everything below reads only pixels where an arm mask is set, and the occlusion
+        # there depends on robot pixels within `margin` of them: work on that window
+        # (same numbers as on the whole frame, at a fraction of the pixels).
+        win = _window([a for a, _ in ref_frames + cur_frames], margin)
+        ref_frames = [(a[win], None if r is None else r[win]) for a, r in ref_frames]
+        cur_frames = [(a[win], None if r is None else r[win]) for a, r in cur_frames]
+        occ = occlusion_mask([r for _, r in ref_frames + cur_frames], margin)
+        visible = ~occ if occ is not None else np.ones(ref_frames[0][0].shape, dtype=bool)
         ref_v = np.mean([a for a, _ in ref_frames], axis=0, dtype=np.float32) * visible
         cur_v = np.mean([a for a, _ in cur_frames], axis=0, dtype=np.float32) * visible
         if max(float(ref_v.sum()), float(cur_v.sum())) < c.min_arm_fraction * arm.size:

@@ -133,6 +133,13 @@ class MotionAwarePolicy:
         from dataclasses import replace
 
         self._trigger_global = MotionTrigger(segmenter, replace(self._trigger_config, mode="global"))
+        if config.confidence_correction:
+            # Load the compiled solver and allocate its workspace for the default frame now,
+            # not at the first correction of the scan (~1.4 s once, measured in the main job).
+            from russ_sim.sensors.ultrasound import UltrasoundConfig
+
+            us = UltrasoundConfig()
+            confidence_map(np.repeat(np.linspace(255.0, 0.0, us.height)[:, None], us.width, axis=1))
         self.reset()
 
     # --- bookkeeping ----------------------------------------------------------------
