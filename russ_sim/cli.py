@@ -242,13 +242,15 @@ def cmd_bench(args: argparse.Namespace) -> int:
     rep = write_bench(Path(args.out), repeats=args.repeats, episode_s=args.episode_s)
     t = rep["timings_ms_median"]
     width = max(len(k) for k in t)
-    print(f"russ-sim bench: median of {args.repeats} calls, 1 torch thread, load {rep['machine']['load_average_1min']:.1f}")
+    print(f"russ-sim bench: median of {args.repeats} calls, 1 thread (torch, numba), nets in "
+          f"{rep['settings']['inference']}, load {rep['machine']['load_average_1min']:.1f}")
     for k, v in t.items():
         unit = "x" if k.endswith(("speedup", "ratio")) else "ms"
         print(f"  {k:<{width}}  {v:9.2f} {unit}")
     if rep["episode"] is not None:
         e = rep["episode"]
-        print(f"  {'episode_real_time_factor':<{width}}  {e['real_time_factor']:9.2f} x  ({e['task']}, first {e['sim_s']:.0f} sim s)")
+        print(f"  {'episode_real_time_factor':<{width}}  {e['real_time_factor']:9.2f} x  ({e['task']}, first "
+              f"{e['sim_s']:.0f} sim s, {e.get('threads', 1)} thread(s) as the main job)")
     b = rep["scan_budget"]
     print(f"  CPU s per simulated s while scanning ({b['task']}: camera {b['rates_hz']['camera']:.0f} Hz, "
           f"B-mode {b['rates_hz']['ultrasound']:.0f} Hz, control {b['rates_hz']['control']:.0f} Hz):")

@@ -73,8 +73,18 @@ def component_timings(repeats: int = 10) -> dict:
     out["confidence_exact_ms"] = _median_ms(lambda: confidence_map(bmode, method="exact"), 3)
     seg = load_arm_segmenter()
     vessel = load_vessel_segmenter()
-    out["arm_segmentation_ms"] = _median_ms(lambda: seg(frame.rgb), repeats)
-    out["vessel_segmentation_ms"] = _median_ms(lambda: vessel(bmode), repeats)
+    # as the scan loop calls them: arm + robot masks (Eq. 6 with occlusion), the vessel
+    # mask on the tracked frame's pixel grid
+    from russ_sim.perception import MotionTrigger, MotionTriggerConfig
+    from russ_sim.policy.motion_aware import FRAME_STRIDE
+
+    out["arm_segmentation_ms"] = _median_ms(lambda: seg.masks(frame.rgb), repeats)
+    out["vessel_segmentation_ms"] = _median_ms(lambda: vessel.mask(bmode, FRAME_STRIDE), repeats)
+    masks = seg.masks(frame.rgb)
+    trigger = MotionTrigger(seg, MotionTriggerConfig(robot_margin=0.03))
+    for _ in range(8):
+        trigger.update_masks(*masks)
+    out["motion_trigger_update_ms"] = _median_ms(lambda: trigger.update_masks(*masks), repeats)
     T_base_camera = hand_eye()[0]
     reset = ScanEnv("static_scan")  # robot parked: the arm seen whole, as the policy registers it
     o2, _ = reset.reset(seed=0)
@@ -118,7 +128,9 @@ def rate_budget(timings: dict, task: str = "motion_aware_scan") -> dict:
         "physics_and_control": c.control_hz * timings["env_step_no_render_ms"],
         "camera_rgbd": cam_hz * timings["camera_rgbd_512x384_ms"],
         "bmode": us_hz * timings["bmode_ms"],
+        "still_camera": timings["camera_still_1536x1152_ms"] / c.still_every_s if c.still_every_s else 0.0,
         "arm_segmentation": cam_hz * timings["arm_segmentation_ms"],  # Eq. 6 on every frame while scanning
+        "motion_trigger": cam_hz * timings.get("motion_trigger_update_ms", 0.0),
         "vessel_segmentation": c.scan_speed_m_s / FRAME_STEP_M * timings["vessel_segmentation_ms"],  # each tracked frame
         "confidence_map": timings["confidence_fast_ms"] / c.confidence_every_s,
     }
@@ -140,12 +152,15 @@ def write_bench(path: Path, repeats: int = 10, episode_s: float = 20.0) -> dict:
     import mujoco
     import torch
 
+    from russ_sim.perception.precision import inference_dtype
+
     t = component_timings(repeats)
     report = {
         "timings_ms_median": t,
         "episode": episode_real_time_factor(sim_s=episode_s) if episode_s > 0 else None,
         "scan_budget": rate_budget(t),
-        "settings": {"repeats": repeats, "torch_threads": 1, "camera": "512x384", "bmode": "375x550",
+        "settings": {"repeats": repeats, "torch_threads": 1, "numba_threads": 1, "camera": "512x384", "bmode": "375x550",
+                     "inference": str(inference_dtype()).removeprefix("torch."),
                      "confidence_tol": __import__("russ_sim.sensors.confidence", fromlist=["TOL"]).TOL},
         "machine": {"cpu_count": os.cpu_count(), "platform": platform.platform(), "python": platform.python_version(),
                     "mujoco": mujoco.__version__, "torch": torch.__version__,

@@ -133,24 +133,20 @@ def log2_mantissa_table() -> np.ndarray:
     return np.log2(m).astype(np.float32)
 
 
-@njit(cache=True, fastmath=True, parallel=True)
+@njit(cache=True, fastmath=True)
 def _box_rows(a, half, tmp):
-    """In place: a[v] ← Σ_{|k| ≤ half} a[v + k] along axis 0 (zero outside), via prefix sums;
-    columns in 8 independent bands (threads), each swept row by row (contiguous)."""
+    """In place: a[v] ← Σ_{|k| ≤ half} a[v + k] along axis 0 (zero outside), via prefix sums."""
     H, W = a.shape
-    bands = 8
-    for b in prange(bands):
-        u0, u1 = b * W // bands, (b + 1) * W // bands
-        for u in range(u0, u1):
-            tmp[0, u] = np.float32(0.0)
-        for v in range(H):
-            for u in range(u0, u1):
-                tmp[v + 1, u] = tmp[v, u] + a[v, u]
-        for v in range(H):
-            hi = min(H, v + half + 1)
-            lo = max(0, v - half)
-            for u in range(u0, u1):
-                a[v, u] = tmp[hi, u] - tmp[lo, u]
+    for u in range(W):
+        tmp[0, u] = np.float32(0.0)
+    for v in range(H):
+        for u in range(W):
+            tmp[v + 1, u] = tmp[v, u] + a[v, u]
+    for v in range(H):
+        hi = min(H, v + half + 1)
+        lo = max(0, v - half)
+        for u in range(W):
+            a[v, u] = tmp[hi, u] - tmp[lo, u]
 
 
 @njit(cache=True, fastmath=True)
@@ -164,7 +160,7 @@ def _box_cols(row, half, tmp):
         row[u] = tmp[min(W, u + half + 1)] - tmp[max(0, u - half)]
 
 
-@njit(cache=True, fastmath=True, parallel=True)
+@njit(cache=True, fastmath=True)
 def psf_power(src_re, src_im, axial_half, lateral_half, gain, tgc_gain, tmp, power):
     """power = |PSF ⊛ sources|² × TGC², the baseband PSF being three box filters along
     each axis (a Gaussian to within a few per cent — central limit theorem), which costs
@@ -175,8 +171,8 @@ def psf_power(src_re, src_im, axial_half, lateral_half, gain, tgc_gain, tmp, pow
     for _ in range(3):
         _box_rows(src_re, axial_half, tmp)
         _box_rows(src_im, axial_half, tmp)
-    for v in prange(H):  # rows are independent
-        row_tmp = np.empty(W + 1, dtype=np.float32)
+    row_tmp = np.empty(W + 1, dtype=np.float32)
+    for v in range(H):
         rr = src_re[v]
         ri = src_im[v]
         for _ in range(3):
