@@ -228,6 +228,29 @@ def test_bad_arguments_name_the_valid_choices():
         load_arm_segmenter(backend="threshold")(np.zeros((10, 10), np.uint8))
     with pytest.raises(ValueError, match="mode must be one of"):
         MotionTriggerConfig(mode="fast")
+    with pytest.raises(ValueError, match="precision must be one of"):
+        load_arm_segmenter(precision="fp16")
+    with pytest.raises(ValueError, match="precision must be one of"):
+        load_vessel_segmenter(precision="int8")
+    from russ_sim.threads import set_compute_threads
+
+    with pytest.raises(ValueError, match="threads must be an integer in"):
+        set_compute_threads(0)
+
+
+def test_bf16_and_fp32_inference_give_the_same_masks():
+    """The bf16 path (the default on CPUs with AMX tiles) against fp32 on fresh renders."""
+    from russ_sim.training.arm_scenes import ArmSceneConfig, ArmSceneRenderer
+
+    nets = {p: load_arm_segmenter("arm", precision=p) for p in ("fp32", "bf16")}
+    assert nets["bf16"].dtype == torch.bfloat16 and nets["fp32"].dtype == torch.float32
+    renderer = ArmSceneRenderer(ArmSceneConfig(variant="arm"))
+    rng = np.random.default_rng(7003)
+    for _ in range(3):
+        f = renderer.sample(rng)
+        a, b = nets["fp32"].masks(f.rgb), nets["bf16"].masks(f.rgb)
+        assert dice(a.arm, b.arm) > 0.99 and dice(a.robot, b.robot) > 0.98
+    renderer.close()
 
 
 def test_missing_corrupt_and_mismatched_checkpoints_fail_clearly(tmp_path):
