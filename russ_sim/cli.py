@@ -208,8 +208,7 @@ def cmd_eval_trigger(args: argparse.Namespace) -> int:
     except ValueError as exc:
         raise SystemExit(f"russ-sim eval-trigger: {exc}") from None
     # The oracle reads the ground truth of the scenario's own scene, so the runner makes it.
-    seg = None if args.backend == "oracle" else load_arm_segmenter(
-        "arm", args.backend, **({"precision": args.precision} if args.backend == "learned" else {}))
+    seg = None if args.backend == "oracle" else load_arm_segmenter("arm", args.backend, precision=args.precision)
     runs = trigger_scenarios(seg, cfg, static_s=args.static_s, seed=args.seed, progress=not args.quiet)
     fps = 30.0
     print(f"\nMotion trigger ({args.backend} masks, mode {cfg.mode}, j = {cfg.lag_frames} frames, T_dice = "
@@ -250,7 +249,7 @@ def cmd_bench(args: argparse.Namespace) -> int:
     if rep["episode"] is not None:
         e = rep["episode"]
         print(f"  {'episode_real_time_factor':<{width}}  {e['real_time_factor']:9.2f} x  ({e['task']}, first "
-              f"{e['sim_s']:.0f} sim s, {e.get('threads', 1)} thread(s) as the main job)")
+              f"{e['sim_s']:.0f} sim s, {e['threads']} thread(s) as the main job)")
     b = rep["scan_budget"]
     print(f"  CPU s per simulated s while scanning ({b['task']}: camera {b['rates_hz']['camera']:.0f} Hz, "
           f"B-mode {b['rates_hz']['ultrasound']:.0f} Hz, control {b['rates_hz']['control']:.0f} Hz):")

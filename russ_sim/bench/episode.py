@@ -354,7 +354,7 @@ def print_summary(s: dict) -> None:
         ("contact force while scanning", f"{s['force_mean_N']:.2f} ± {s['force_std_N']:.2f} N (max {s['force_max_N']:.2f} N)"),
         ("hand–eye residual / true error", f"{s['hand_eye_residual_mm']:.2f} / {s['hand_eye_error_mm']:.2f} mm"),
         ("sim time / wall time", f"{s['sim_time_s']:.1f} s / {s['wall_time_s']:.1f} s"),
-        ("real-time factor (episode loop)", f"{s['real_time_factor']:.2f}x on {s.get('compute_threads', 1)} thread(s)"),
+        ("real-time factor (episode loop)", f"{s['real_time_factor']:.2f}x on {s['compute_threads']} thread(s)"),
     ]
     width = max(len(r[0]) for r in rows)
     for k, v in rows:

@@ -75,14 +75,16 @@ def component_timings(repeats: int = 10) -> dict:
     vessel = load_vessel_segmenter()
     # as the scan loop calls them: arm + robot masks (Eq. 6 with occlusion), the vessel
     # mask on the tracked frame's pixel grid
-    from russ_sim.perception import MotionTrigger, MotionTriggerConfig
-    from russ_sim.policy.motion_aware import FRAME_STRIDE
+    from russ_sim.config import load_task
+    from russ_sim.perception import MotionTrigger
+    from russ_sim.policy.motion_aware import FRAME_STRIDE, trigger_config
 
     out["arm_segmentation_ms"] = _median_ms(lambda: seg.masks(frame.rgb), repeats)
     out["vessel_segmentation_ms"] = _median_ms(lambda: vessel.mask(bmode, FRAME_STRIDE), repeats)
     masks = seg.masks(frame.rgb)
-    trigger = MotionTrigger(seg, MotionTriggerConfig(robot_margin=0.03))
-    for _ in range(8):
+    tc = trigger_config(load_task("motion_aware_scan"), env.control_dt)
+    trigger = MotionTrigger(seg, tc)
+    for _ in range(tc.lag_frames + tc.average_frames):  # a full history: every call scores
         trigger.update_masks(*masks)
     out["motion_trigger_update_ms"] = _median_ms(lambda: trigger.update_masks(*masks), repeats)
     T_base_camera = hand_eye()[0]
@@ -130,7 +132,7 @@ def rate_budget(timings: dict, task: str = "motion_aware_scan") -> dict:
         "bmode": us_hz * timings["bmode_ms"],
         "still_camera": timings["camera_still_1536x1152_ms"] / c.still_every_s if c.still_every_s else 0.0,
         "arm_segmentation": cam_hz * timings["arm_segmentation_ms"],  # Eq. 6 on every frame while scanning
-        "motion_trigger": cam_hz * timings.get("motion_trigger_update_ms", 0.0),
+        "motion_trigger": cam_hz * timings["motion_trigger_update_ms"],
         "vessel_segmentation": c.scan_speed_m_s / FRAME_STEP_M * timings["vessel_segmentation_ms"],  # each tracked frame
         "confidence_map": timings["confidence_fast_ms"] / c.confidence_every_s,
     }

@@ -64,6 +64,11 @@ def input_tensor(images: np.ndarray) -> torch.Tensor:
     return x.mul_(1.0 / 255.0).sub_(0.5)
 
 
+def run_net(net: torch.nn.Module, images: np.ndarray, dtype: torch.dtype) -> torch.Tensor:
+    """Logits (N, C, h, w) float32 of `net` (held in `dtype`, channels-last) for (N, h, w, 3) uint8."""
+    return net(input_tensor(images).to(dtype).contiguous(memory_format=torch.channels_last)).float()
+
+
 class ZoomWindow(NamedTuple):
     """Where the main net looks: the frame area-resized to `scaled_size` (w, h), then the
     crop whose top-left corner is (x0, y0) in it (parts outside are padded)."""
@@ -147,8 +152,7 @@ class ZoomPipeline:
         self.min_share = float(zoom["min_share"])
 
     def _run(self, net: torch.nn.Module, image: np.ndarray) -> torch.Tensor:
-        x = input_tensor(image[None]).to(self.dtype).contiguous(memory_format=torch.channels_last)
-        return net(x)[0].float()
+        return run_net(net, image[None], self.dtype)[0]
 
     @torch.inference_mode()
     def window(self, rgb: np.ndarray) -> ZoomWindow:
@@ -210,9 +214,8 @@ class LearnedSegmenter:
         rgb = check_rgb(rgb)
         if self.zoom is not None:
             return self.zoom.logits(rgb, classes)
-        x = input_tensor(to_network_input(rgb, self.input_size)[None]).to(self.dtype)
-        x = x.contiguous(memory_format=torch.channels_last)
-        out = self.model(x)[:, classes].float().contiguous()  # plain layout: 8x faster to resize than channels-last
+        out = run_net(self.model, to_network_input(rgb, self.input_size)[None], self.dtype)
+        out = out[:, classes].contiguous()  # plain layout: 8x faster to resize than channels-last
         if out.shape[-2:] != rgb.shape[:2]:
             out = torch.nn.functional.interpolate(out, size=rgb.shape[:2], mode="bilinear", align_corners=False)
         return out[0]
@@ -290,8 +293,9 @@ def load_arm_segmenter(variant: str = "arm", backend: str = "learned", *, weight
     weights: a checkpoint path for backend "learned" (default: the shipped one of the
     variant). camera, data: the RGBDCamera and MjData the "oracle" backend reads.
     precision: "auto" (bf16 on CPUs with AMX tiles, else fp32), "fp32" or "bf16"
-    (backend "learned"; see perception.precision).
+    (used by backend "learned", checked for all; see perception.precision).
     """
+    inference_dtype(precision)  # a bad value is an error whatever the backend
     if variant not in VARIANTS:
         raise ValueError(f"variant must be one of {VARIANTS}, got {variant!r}")
     if backend not in BACKENDS:

@@ -97,6 +97,21 @@ def _cylindrical(p) -> np.ndarray:
     return np.array([np.hypot(p[0], p[1]), np.arctan2(p[1], p[0]), p[2]])
 
 
+def trigger_config(config: TaskConfig, control_dt: float):
+    """The Dice monitor's settings for the task (MotionTriggerConfig)."""
+    from russ_sim.perception import MotionTriggerConfig
+
+    fps = 1.0 / (config.camera_every * control_dt)
+    # A stop needs ~0.1 s of low scores (≥ 2 frames) and the robot's mask grown by 3 % of
+    # the width: the probe sliding over the arm flickers single slices (measured in the
+    # main job after large rotations: false stops with 2 frames and 2 %).
+    # The trigger's 3-frame average is tuned at 30 fps (0.1 s); keep it at ~0.1 s.
+    return MotionTriggerConfig(
+        lag_frames=config.dice_lag_frames, threshold=config.dice_threshold,
+        consecutive=max(2, round(0.1 * fps)), robot_margin=0.03,
+        average_frames=max(1, round(0.1 * fps)))
+
+
 class MotionAwarePolicy:
     """Callable policy: `act(obs, info=None) -> action` (absolute mode of ScanEnv).
 
@@ -107,7 +122,7 @@ class MotionAwarePolicy:
 
     def __init__(self, config: TaskConfig, K: np.ndarray, T_base_camera: np.ndarray, segmenter,
                  vessel_segmenter=None, control_dt: float = 0.01) -> None:
-        from russ_sim.perception import MotionTrigger, MotionTriggerConfig
+        from russ_sim.perception import MotionTrigger
         from russ_sim.registration import artery_template, skin_template
 
         self.config = config
@@ -118,15 +133,7 @@ class MotionAwarePolicy:
         self.dt = control_dt
         self.skin_template = skin_template()
         self.artery_template = artery_template()
-        fps = 1.0 / (config.camera_every * control_dt)
-        # A stop needs ~0.1 s of low scores (≥ 2 frames) and the robot's mask grown by 3 % of
-        # the width: the probe sliding over the arm flickers single slices (measured in the
-        # main job after large rotations: false stops with 2 frames and 2 %).
-        # The trigger's 3-frame average is tuned at 30 fps (0.1 s); keep it at ~0.1 s.
-        self._trigger_config = MotionTriggerConfig(
-            lag_frames=config.dice_lag_frames, threshold=config.dice_threshold,
-            consecutive=max(2, round(0.1 * fps)), robot_margin=0.03,
-            average_frames=max(1, round(0.1 * fps)))
+        self._trigger_config = trigger_config(config, control_dt)
         self.trigger = MotionTrigger(segmenter, self._trigger_config)
         # Eq. 6 on the whole mask only: used once a stop turned out to be a false alarm
         # (re-registration found no move)

@@ -48,8 +48,8 @@ def evaluate_segmentation(variant: str, n_images: int, seed: int, backends: tupl
 
     renderer = ArmSceneRenderer(ArmSceneConfig(variant=variant, randomize_look=randomize_look))
     rng = np.random.default_rng(seed)
-    segs = {b: load_arm_segmenter(variant, b, weights=weights if b == "learned" else None,
-                                  **({"precision": precision} if b == "learned" else {})) for b in backends}
+    segs = {b: load_arm_segmenter(variant, b, weights=weights if b == "learned" else None, precision=precision)
+            for b in backends}
     scores = {b: [] for b in backends}
     times = {b: [] for b in backends}
     occluded = []
