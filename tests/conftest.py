@@ -1,4 +1,10 @@
+import os
+
 import russ_sim  # noqa: F401  (first: picks the headless GL backend before mujoco loads)
+from russ_sim.threads import side_by_side
+
+if os.environ.get("PYTEST_XDIST_WORKER"):  # the workers share the cores: one thread each
+    side_by_side()
 
 import mujoco
 import numpy as np

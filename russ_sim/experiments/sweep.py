@@ -80,9 +80,9 @@ def _worker_init() -> None:
     # the workers, and Open3D's ICP gives the same result for the same seed single-threaded.
     os.environ["OMP_NUM_THREADS"] = "1"
     os.environ.setdefault("MUJOCO_GL", "egl")
-    from russ_sim.threads import set_compute_threads
+    from russ_sim.threads import side_by_side
 
-    set_compute_threads(1)
+    side_by_side()
 
 
 def run_one(experiment: str, spec: dict, tiny: bool) -> dict:
@@ -136,7 +136,8 @@ def _ray_map(experiment: str, todo: list[dict], tiny: bool, workers: int, addres
         import ray
     except ImportError:
         raise SystemExit("russ-sim sweep --ray needs Ray: pip install 'russ_sim[ray]'") from None
-    env = {"OMP_NUM_THREADS": "1", "MUJOCO_GL": os.environ.get("MUJOCO_GL", "egl")}
+    env = {"OMP_NUM_THREADS": "1", "LP_NUM_THREADS": os.environ.get("LP_NUM_THREADS", "1"),
+           "MUJOCO_GL": os.environ.get("MUJOCO_GL", "egl")}
     started = not ray.is_initialized()
     if started:
         if address == "local":
