@@ -125,3 +125,24 @@ def test_strided_vessel_mask_matches_the_full_mask_thinned():
         assert np.hypot(*(c_new - c_true)) < 5.0  # 0.5 mm
     with pytest.raises(ValueError, match="stride"):
         seg.mask(frames[0].image, 0)
+
+
+def test_batched_vessel_masks_equal_the_one_at_a_time_masks():
+    """The policy makes the tracked frames' vessel masks after the scan, in batches: the
+    same masks as one call per frame, at both strides; a batch of mixed shapes is refused."""
+    from russ_sim.perception import load_vessel_segmenter
+    from russ_sim.training.bmode_sweeps import BModeSweepRenderer
+
+    seg = load_vessel_segmenter()
+    images = [f.image for f in BModeSweepRenderer(((21, 60.0),)).sweep(np.random.default_rng(32), 5)]
+    assert any(seg.mask(im, 2).any() for im in images)  # the lumen is in some of them
+    for stride in (1, 2):
+        single = [seg.mask(im, stride) for im in images]
+        batched = seg.masks(images, stride, batch=3)  # a full batch and a partial one
+        assert len(batched) == len(images)
+        for a, b in zip(single, batched):
+            assert a.shape == b.shape and np.array_equal(a, b)
+    with pytest.raises(ValueError, match="share a shape"):
+        seg.masks([images[0], images[0][:, :-1]])
+    with pytest.raises(ValueError, match="batch"):
+        seg.masks(images, 2, batch=0)

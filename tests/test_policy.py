@@ -110,6 +110,6 @@ def test_same_seed_same_summary():
     cfg = load_task("fast_scan", sweep_length_m=0.02, moves=0)
     a, b = (run_episode(seed=4, config=cfg, progress=False, record=False, max_sim_s=3.0).summary for _ in range(2))
     for s in (a, b):
-        for k in ("wall_time_s", "real_time_factor", "hand_eye_error_mm", "hand_eye_residual_mm"):
+        for k in ("wall_time_s", "vessel_masks_wall_s", "real_time_factor", "hand_eye_error_mm", "hand_eye_residual_mm"):
             s.pop(k)
     assert _close(a, b), (a, b)

@@ -15,7 +15,7 @@ import pytest
 from russ_sim.experiments import EXPERIMENTS, read_results, run_sweep
 from russ_sim.experiments.sweep import RESULTS
 
-TIMING_KEYS = {"time_ms", "wall_time_s", "real_time_factor", "ms_median", "ms_mean", "ms_std"}
+TIMING_KEYS = {"time_ms", "wall_time_s", "vessel_masks_wall_s", "real_time_factor", "ms_median", "ms_mean", "ms_std"}
 
 
 def _strip_timing(obj):

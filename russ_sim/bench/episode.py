@@ -117,10 +117,13 @@ def run_episode(seed: int = 0, config: TaskConfig | None = None, out_dir: Path |
         bar.close()
     sim_time = float(obs["time"][0])
     wall_loop = time.perf_counter() - wall_start
+    policy.finish_frames()  # the tracked frames' vessel masks: for the volume and Eq. 9, after the scan
+    wall_vessel = time.perf_counter() - wall_start - wall_loop
     log = {k: np.array(v) for k, v in trace.items()}
     summary = _summary(seed, config, env, policy, log, us_gt, sim_time, wall_loop, time.perf_counter() - wall0,
                        terminated)
     summary["compute_threads"] = threads
+    summary["vessel_masks_wall_s"] = wall_vessel
     summary["hand_eye_residual_mm"] = 1e3 * he_residual
     summary["hand_eye_error_mm"] = 1e3 * he_error
     env.close()
@@ -355,6 +358,7 @@ def print_summary(s: dict) -> None:
         ("hand–eye residual / true error", f"{s['hand_eye_residual_mm']:.2f} / {s['hand_eye_error_mm']:.2f} mm"),
         ("sim time / wall time", f"{s['sim_time_s']:.1f} s / {s['wall_time_s']:.1f} s"),
         ("real-time factor (episode loop)", f"{s['real_time_factor']:.2f}x on {s['compute_threads']} thread(s)"),
+        ("vessel masks of the tracked frames (after the loop)", f"{s['vessel_masks_wall_s']:.1f} s"),
     ]
     width = max(len(r[0]) for r in rows)
     for k, v in rows:

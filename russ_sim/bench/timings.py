@@ -81,6 +81,9 @@ def component_timings(repeats: int = 10) -> dict:
 
     out["arm_segmentation_ms"] = _median_ms(lambda: seg.masks(frame.rgb), repeats)
     out["vessel_segmentation_ms"] = _median_ms(lambda: vessel.mask(bmode, FRAME_STRIDE), repeats)
+    # as the policy makes them after the scan (finish_frames): batched, per frame
+    eight = [bmode] * 8
+    out["vessel_segmentation_batched_ms"] = _median_ms(lambda: vessel.masks(eight, FRAME_STRIDE), max(3, repeats // 3)) / 8
     masks = seg.masks(frame.rgb)
     tc = trigger_config(load_task("motion_aware_scan"), env.control_dt)
     trigger = MotionTrigger(seg, tc)
@@ -133,14 +136,15 @@ def rate_budget(timings: dict, task: str = "motion_aware_scan") -> dict:
         "still_camera": timings["camera_still_1536x1152_ms"] / c.still_every_s if c.still_every_s else 0.0,
         "arm_segmentation": cam_hz * timings["arm_segmentation_ms"],  # Eq. 6 on every frame while scanning
         "motion_trigger": cam_hz * timings["motion_trigger_update_ms"],
-        "vessel_segmentation": c.scan_speed_m_s / FRAME_STEP_M * timings["vessel_segmentation_ms"],  # each tracked frame
         "confidence_map": timings["confidence_fast_ms"] / c.confidence_every_s,
     }
     per_s = {k: v / 1e3 for k, v in per_s.items()}
     total = sum(per_s.values())
     cores = os.cpu_count() or 1
+    # not in the loop: the tracked frames' vessel masks, made after the scan (finish_frames)
+    after = {"vessel_segmentation": c.scan_speed_m_s / FRAME_STEP_M * timings["vessel_segmentation_batched_ms"] / 1e3}
     return {"task": task, "rates_hz": {"control": c.control_hz, "camera": cam_hz, "ultrasound": us_hz},
-            "cpu_s_per_sim_s": per_s, "total_cpu_s_per_sim_s": total,
+            "cpu_s_per_sim_s": per_s, "total_cpu_s_per_sim_s": total, "after_loop_cpu_s_per_sim_s": after,
             "rtf_bound_one_core": 1.0 / total, "rtf_bound_all_cores": cores / total, "cores": cores}
 
 

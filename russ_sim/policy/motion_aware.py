@@ -154,8 +154,10 @@ class MotionAwarePolicy:
     def reset(self) -> None:
         self.phase = Phase.REGISTER
         self.events: list[Event] = []
+        # the tracked frames; their vessel masks are made after the loop (finish_frames)
         self.frames: list[TrackedFrame] = []
         self.frame_s: list[float] = []  # arc length of the plan at each tracked frame
+        self._unsegmented: list[tuple[int, np.ndarray]] = []  # (frame index, full B-mode) awaiting a vessel mask
         self.sweep = 0
         self.trajectory = None
         self.roll = None  # per-pose in-plane corrections (rad), Eq. 5
@@ -509,6 +511,8 @@ class MotionAwarePolicy:
                 while self.frames and self.frames[-1].sweep == self.sweep and self.frames[-1].time > onset:
                     self.frames.pop()
                     self.frame_s.pop()
+                while self._unsegmented and self._unsegmented[-1][0] >= len(self.frames):
+                    self._unsegmented.pop()
                 same = bool(self.frames) and self.frames[-1].sweep == self.sweep
                 self._break_s = self.frame_s[-1] if same else self._s0
                 # the pose the last good frame was taken at: where the scan picks up again
@@ -527,16 +531,30 @@ class MotionAwarePolicy:
         if self._last_frame_pos is not None and np.linalg.norm(p_now - self._last_frame_pos) < FRAME_STEP_M:
             return
         self._last_frame_pos = p_now.copy()
-        img = obs["bmode"]
-        vessel = None
+        img = obs["bmode"]  # the env's own copy: kept as it is
         if self.vessel_segmenter is not None:
-            if hasattr(self.vessel_segmenter, "mask"):  # the shipped net: logits only where kept
-                vessel = self.vessel_segmenter.mask(img, FRAME_STRIDE)
-            else:
-                vessel = np.asarray(self.vessel_segmenter(img), bool)[::FRAME_STRIDE, ::FRAME_STRIDE]
-        self.frames.append(TrackedFrame(t, img[::FRAME_STRIDE, ::FRAME_STRIDE].copy(), vessel,
+            self._unsegmented.append((len(self.frames), img))
+        self.frames.append(TrackedFrame(t, img[::FRAME_STRIDE, ::FRAME_STRIDE].copy(), None,
                                         make_transform(R_now, p_now), self.sweep, FRAME_STRIDE))
         self.frame_s.append(self.s)
+
+    def finish_frames(self) -> None:
+        """Give the tracked frames their vessel masks (the vessel segmenter on the kept
+        full-resolution B-mode images, in batches). Nothing in the loop reads them: the
+        volume and the stitching (Eq. 9) are made after the scan, as in the paper, so the
+        network runs here and not at 24 frames per second inside the loop. Idempotent;
+        stitched_poses calls it."""
+        if not self._unsegmented:
+            return
+        index, images = zip(*self._unsegmented)
+        seg = self.vessel_segmenter
+        if hasattr(seg, "masks"):  # the shipped net: batched, logits only where kept
+            masks = seg.masks(list(images), FRAME_STRIDE)
+        else:
+            masks = [np.asarray(seg(im), bool)[::FRAME_STRIDE, ::FRAME_STRIDE] for im in images]
+        for i, m in zip(index, masks):
+            self.frames[i] = self.frames[i]._replace(vessel=m)
+        self._unsegmented.clear()
 
     def _reregister(self, obs, info, t) -> None:
         from russ_sim.registration import reregister
@@ -632,6 +650,7 @@ class MotionAwarePolicy:
 
         if method not in STITCH_METHODS:
             raise ValueError(f"method must be one of {STITCH_METHODS}, got {method!r}")
+        self.finish_frames()
         poses = [f.T_base_probe for f in self.frames]
         sweeps = np.array([f.sweep for f in self.frames])
         if method == "none" or not self.T_mc_list:
