@@ -135,29 +135,39 @@ def log2_mantissa_table() -> np.ndarray:
 
 @njit(cache=True, fastmath=True)
 def _box_rows(a, half, tmp):
-    """In place: a[v] ← Σ_{|k| ≤ half} a[v + k] along axis 0 (zero outside), via prefix sums."""
+    """In place: a[v] ← Σ_{|k| ≤ half} a[v + k] along axis 0 (zero outside); tmp: ≥ H rows.
+    The taps are summed directly, each a pass over whole rows (vectorised): a prefix sum
+    is a serial chain, slower at these half-widths of 1–2."""
     H, W = a.shape
-    for u in range(W):
-        tmp[0, u] = np.float32(0.0)
     for v in range(H):
         for u in range(W):
-            tmp[v + 1, u] = tmp[v, u] + a[v, u]
+            tmp[v, u] = a[v, u]
     for v in range(H):
-        hi = min(H, v + half + 1)
         lo = max(0, v - half)
+        hi = min(H, v + half + 1)
         for u in range(W):
-            a[v, u] = tmp[hi, u] - tmp[lo, u]
+            a[v, u] = tmp[lo, u]
+        for k in range(lo + 1, hi):
+            for u in range(W):
+                a[v, u] += tmp[k, u]
 
 
 @njit(cache=True, fastmath=True)
-def _box_cols(row, half, tmp):
-    """In place along one row: row[u] ← Σ_{|k| ≤ half} row[u + k] (zero outside)."""
+def _box_cols(row, half, pad):
+    """In place along one row: row[u] ← Σ_{|k| ≤ half} row[u + k] (zero outside); pad:
+    W + 2·half scratch. Tap by tap over the whole row, as _box_rows (a prefix sum along
+    the row is a serial chain: 0.58× the time of the whole PSF pass, measured)."""
     W = row.shape[0]
-    tmp[0] = np.float32(0.0)
+    for u in range(half):
+        pad[u] = np.float32(0.0)
+        pad[W + half + u] = np.float32(0.0)
     for u in range(W):
-        tmp[u + 1] = tmp[u] + row[u]
+        pad[half + u] = row[u]
     for u in range(W):
-        row[u] = tmp[min(W, u + half + 1)] - tmp[max(0, u - half)]
+        row[u] = pad[u]
+    for k in range(1, 2 * half + 1):
+        for u in range(W):
+            row[u] += pad[u + k]
 
 
 @njit(cache=True, fastmath=True)
@@ -166,18 +176,18 @@ def psf_power(src_re, src_im, axial_half, lateral_half, gain, tgc_gain, tmp, pow
     each axis (a Gaussian to within a few per cent — central limit theorem), which costs
     a few additions per pixel instead of a 7 × 13-tap convolution.
     axial_half, lateral_half: half-widths of the boxes; gain: the PSF's total weight;
-    tmp: (H + 1, W) float32 scratch. src_re, src_im are overwritten."""
+    tmp: (≥ H, W) float32 scratch. src_re, src_im are overwritten."""
     H, W = src_re.shape
     for _ in range(3):
         _box_rows(src_re, axial_half, tmp)
         _box_rows(src_im, axial_half, tmp)
-    row_tmp = np.empty(W + 1, dtype=np.float32)
+    pad = np.empty(W + 2 * lateral_half, dtype=np.float32)
     for v in range(H):
         rr = src_re[v]
         ri = src_im[v]
         for _ in range(3):
-            _box_cols(rr, lateral_half, row_tmp)
-            _box_cols(ri, lateral_half, row_tmp)
+            _box_cols(rr, lateral_half, pad)
+            _box_cols(ri, lateral_half, pad)
         g2 = (gain * tgc_gain[v]) ** 2
         pv = power[v]
         for u in range(W):
