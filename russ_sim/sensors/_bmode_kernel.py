@@ -133,16 +133,16 @@ def log2_mantissa_table() -> np.ndarray:
     return np.log2(m).astype(np.float32)
 
 
-@njit(cache=True, fastmath=True)
+@njit(cache=True, fastmath=True, parallel=True)  # output rows are independent
 def _box_rows(a, half, tmp):
     """In place: a[v] ← Σ_{|k| ≤ half} a[v + k] along axis 0 (zero outside); tmp: ≥ H rows.
     The taps are summed directly, each a pass over whole rows (vectorised): a prefix sum
     is a serial chain, slower at these half-widths of 1–2."""
     H, W = a.shape
-    for v in range(H):
+    for v in prange(H):
         for u in range(W):
             tmp[v, u] = a[v, u]
-    for v in range(H):
+    for v in prange(H):
         lo = max(0, v - half)
         hi = min(H, v + half + 1)
         for u in range(W):
@@ -152,7 +152,7 @@ def _box_rows(a, half, tmp):
                 a[v, u] += tmp[k, u]
 
 
-@njit(cache=True, fastmath=True)
+@njit(cache=True, fastmath=True, inline="always")
 def _box_cols(row, half, pad):
     """In place along one row: row[u] ← Σ_{|k| ≤ half} row[u + k] (zero outside); pad:
     W + 2·half scratch. Tap by tap over the whole row, as _box_rows (a prefix sum along
@@ -170,7 +170,7 @@ def _box_cols(row, half, pad):
             row[u] += pad[u + k]
 
 
-@njit(cache=True, fastmath=True)
+@njit(cache=True, fastmath=True, parallel=True)  # rows in blocks on the cores; the same image on one (measured)
 def psf_power(src_re, src_im, axial_half, lateral_half, gain, tgc_gain, tmp, power):
     """power = |PSF ⊛ sources|² × TGC², the baseband PSF being three box filters along
     each axis (a Gaussian to within a few per cent — central limit theorem), which costs
@@ -181,17 +181,19 @@ def psf_power(src_re, src_im, axial_half, lateral_half, gain, tgc_gain, tmp, pow
     for _ in range(3):
         _box_rows(src_re, axial_half, tmp)
         _box_rows(src_im, axial_half, tmp)
-    pad = np.empty(W + 2 * lateral_half, dtype=np.float32)
-    for v in range(H):
-        rr = src_re[v]
-        ri = src_im[v]
-        for _ in range(3):
-            _box_cols(rr, lateral_half, pad)
-            _box_cols(ri, lateral_half, pad)
-        g2 = (gain * tgc_gain[v]) ** 2
-        pv = power[v]
-        for u in range(W):
-            pv[u] = (rr[u] * rr[u] + ri[u] * ri[u]) * g2 + np.float32(1e-30)
+    n_blocks = 32
+    for blk in prange(n_blocks):
+        pad = np.empty(W + 2 * lateral_half, dtype=np.float32)
+        for v in range(blk * H // n_blocks, (blk + 1) * H // n_blocks):
+            rr = src_re[v]
+            ri = src_im[v]
+            for _ in range(3):
+                _box_cols(rr, lateral_half, pad)
+                _box_cols(ri, lateral_half, pad)
+            g2 = (gain * tgc_gain[v]) ** 2
+            pv = power[v]
+            for u in range(W):
+                pv[u] = (rr[u] * rr[u] + ri[u] * ri[u]) * g2 + np.float32(1e-30)
 
 
 @njit(cache=True)
