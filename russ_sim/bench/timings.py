@@ -66,7 +66,14 @@ def component_timings(repeats: int = 10) -> dict:
     R, p = phantom_pose(m, d)
     ph = ArmPhantom()
     centre = ph.artery_centerline(np.array([-0.12]))[0]
-    approach(env.loop, skin_point(ph, R, p, -0.12, centre[1]), probe_down_quat(R), 5.0)
+    on_skin = skin_point(ph, R, p, -0.12, centre[1])
+    approach(env.loop, on_skin, probe_down_quat(R), 5.0)
+    # a control period while scanning: the law and 10 physics steps with the probe pressed
+    # on the arm (contacts with the skin), as the loop spends it
+    from russ_sim.control import Target
+
+    pressed = Target(on_skin, probe_down_quat(R), 5.0)
+    out["control_step_in_contact_ms"] = _median_ms(lambda: env.loop.step(pressed, 1), repeats * 10)
     bmode = env.ultrasound.render(d).image
     out["bmode_ms"] = _median_ms(lambda: env.ultrasound.render(d), repeats)
     out["confidence_fast_ms"] = _median_ms(lambda: confidence_map(bmode), max(3, repeats // 3))
@@ -130,7 +137,7 @@ def rate_budget(timings: dict, task: str = "motion_aware_scan") -> dict:
     c = load_task(task)
     cam_hz, us_hz = c.control_hz / c.camera_every, c.control_hz / c.ultrasound_every
     per_s = {
-        "physics_and_control": c.control_hz * timings["env_step_no_render_ms"],
+        "physics_and_control": c.control_hz * timings["control_step_in_contact_ms"],
         "camera_rgbd": cam_hz * timings["camera_rgbd_512x384_ms"],
         "bmode": us_hz * timings["bmode_ms"],
         "still_camera": timings["camera_still_1536x1152_ms"] / c.still_every_s if c.still_every_s else 0.0,
