@@ -542,8 +542,9 @@ class MotionAwarePolicy:
         """Give the tracked frames their vessel masks (the vessel segmenter on the kept
         full-resolution B-mode images, in batches). Nothing in the loop reads them: the
         volume and the stitching (Eq. 9) are made after the scan, as in the paper, so the
-        network runs here and not at 24 frames per second inside the loop. Idempotent;
-        stitched_poses calls it."""
+        network runs here and not at 24 frames per second inside the loop. Until then each
+        tracked frame keeps its B-mode image (206 kB; the default episode's 779 frames:
+        160 MB). Idempotent; stitched_poses calls it."""
         if not self._unsegmented:
             return
         index, images = zip(*self._unsegmented)
