@@ -66,6 +66,29 @@ def test_same_seed_same_frame(scene):
     assert np.any(a.depth != c.depth)
 
 
+def test_capture_is_the_render_plus_bounded_rgb_noise(scene):
+    """capture converts the GL read-back in one pass: without noise it is exactly the
+    render's image and depth model; with noise every value moves by at most a, about
+    symmetrically, and the noise of one seed is the same every time."""
+    m, d = scene
+    exact = RGBDCamera(m, CameraConfig(rgb_noise=0.0, depth_noise=False))
+    noisy = RGBDCamera(m, CameraConfig(depth_noise=False))
+    rgb, true = exact._rgbd.render(d, "kinect")
+    f = exact.capture(d, np.random.default_rng(0))
+    np.testing.assert_array_equal(f.rgb, rgb)
+    np.testing.assert_array_equal(f.depth, exact.sense_depth(true, np.random.default_rng(0)))
+    g, h = (noisy.capture(d, np.random.default_rng(3)) for _ in range(2))
+    exact.close()
+    noisy.close()
+    np.testing.assert_array_equal(g.rgb, h.rgb)
+    np.testing.assert_array_equal(g.depth, f.depth)
+    a = int(round(CameraConfig().rgb_noise * np.sqrt(3.0)))
+    diff = g.rgb.astype(int) - rgb
+    inside = (rgb > a) & (rgb < 255 - a)  # away from the clipping at 0 and 255
+    assert np.abs(diff).max() <= a and set(np.unique(diff[inside])) == set(range(-a, a + 1))
+    assert abs(diff[inside].mean()) < 0.02 and diff[inside].std() == pytest.approx(np.sqrt(a * (a + 1) / 3), rel=0.02)
+
+
 def test_depth_noise_model(scene):
     m, d = scene
     cfg = CameraConfig()

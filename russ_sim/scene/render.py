@@ -75,8 +75,8 @@ class RGBDRenderer:
         far = np.float32(model.vis.map.zfar * extent)
         c = -(far + near) / (far - near)
         d = -(np.float32(2) * far * near) / (far - near)
-        self._c = float(np.float32(-0.5) * c - np.float32(0.5))  # reversed-Z coefficients
-        self._d = float(np.float32(-0.5) * d)
+        self.depth_c = np.float32(np.float32(-0.5) * c - np.float32(0.5))  # reversed-Z coefficients
+        self.depth_d = np.float32(np.float32(-0.5) * d)
         self._rgb = np.empty((height, width, 3), dtype=np.uint8)
         self._depth = np.empty((height, width), dtype=np.float32)
 
@@ -87,15 +87,24 @@ class RGBDRenderer:
 
         option: visibility flags (e.g. geom groups); default MuJoCo's (groups 0–2 shown).
         """
+        gl_rgb, gl_depth = self.render_gl(data, camera, option)
+        rgb = np.flipud(gl_rgb).copy()  # OpenGL rows run bottom-up
+        depth = self.depth_d / (np.flipud(gl_depth) + self.depth_c)
+        return rgb, depth
+
+    def render_gl(
+        self, data: mujoco.MjData, camera: str, option: mujoco.MjvOption | None = None
+    ) -> tuple[np.ndarray, np.ndarray]:
+        """The GL read-back itself: rgb uint8 and the reversed-Z depth buffer, rows bottom-up
+        (metric depth = depth_d / (buffer + depth_c)). The renderer's own arrays, overwritten
+        by the next render: for callers that convert them in one pass (the camera model)."""
         self._cam.fixedcamid = self.model.camera(camera).id
         self._gl.make_current()
         mujoco.mjv_updateScene(self.model, data, option or self._opt, None, self._cam,
                                mujoco.mjtCatBit.mjCAT_ALL, self._scene)
         mujoco.mjr_render(self._rect, self._scene, self._con)
         mujoco.mjr_readPixels(self._rgb, self._depth, self._rect, self._con)
-        rgb = np.flipud(self._rgb).copy()  # OpenGL rows run bottom-up
-        depth = np.float32(self._d) / (np.flipud(self._depth) + np.float32(self._c))
-        return rgb, depth
+        return self._rgb, self._depth
 
     def render_segmentation(
         self, data: mujoco.MjData, camera: str, option: mujoco.MjvOption | None = None

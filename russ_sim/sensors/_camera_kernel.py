@@ -69,21 +69,32 @@ def depth_model(true_depth, fov_mask, seed, table, sigma_1m, quantum, z_min, z_m
             out[v, u] = z
 
 
-@njit(cache=True, parallel=True)
-def add_rgb_noise(rgb, seed, a, out):
-    """out = clip(rgb + n, 0, 255), n uniform on the integers −a … a per channel value
-    (four 16-bit lanes of one hash per four values; blocks of 4096 values in parallel)."""
-    flat_in = rgb.reshape(-1)
-    flat_out = out.reshape(-1)
+@njit(cache=True, parallel=True)  # rows are independent: prange over them
+def frame_from_gl(gl_rgb, gl_depth, depth_c, depth_d, seed, a, rgb_out, depth_out):
+    """One pass from the GL read-back to image rows: rows flipped (OpenGL's run bottom-up),
+    metric depth z = d / (buffer + c) from the reversed-Z buffer (float32, as
+    RGBDRenderer.render computes it), and RGB noise: clip(rgb + n, 0, 255), n uniform on
+    the integers −a … a per channel value, four 16-bit lanes of one hash per four values
+    of the flipped image (a = 0: none). Replaces a flipped copy, two temporary depth
+    arrays and a separate noise pass."""
+    H, W = gl_depth.shape
     s = np.uint64(seed) * _GOLDEN
     span = np.uint64(2 * a + 1)
-    n_all = flat_in.shape[0]
-    for blk in prange((n_all + 4095) // 4096):
+    for v in prange(H):
+        src = H - 1 - v
+        for u in range(W):
+            depth_out[v, u] = depth_d / (gl_depth[src, u] + depth_c)
+        row_in = gl_rgb[src].reshape(-1)
+        row_out = rgb_out[v].reshape(-1)
+        base = v * W * 3  # flat index of the row's first value in the flipped image
         h = np.uint64(0)
-        for i in range(blk * 4096, min(n_all, (blk + 1) * 4096)):
-            if i % 4 == 0:
-                h = _mix(s + np.uint64(i >> 2))
-            lane = (h >> np.uint64(16 * (i % 4))) & np.uint64(0xFFFF)
-            n = np.int16((lane * span) >> np.uint64(16)) - np.int16(a)  # bias < span / 2¹⁶
-            v = np.int16(flat_in[i]) + n
-            flat_out[i] = np.uint8(min(max(v, 0), 255))
+        for j in range(3 * W):
+            value = np.int16(row_in[j])
+            if a > 0:
+                i = base + j
+                if j == 0 or i % 4 == 0:
+                    h = _mix(s + np.uint64(i >> 2))
+                lane = (h >> np.uint64(16 * (i % 4))) & np.uint64(0xFFFF)
+                value += np.int16((lane * span) >> np.uint64(16)) - np.int16(a)  # bias < span / 2¹⁶
+            row_out[j] = np.uint8(min(max(value, 0), 255))
+

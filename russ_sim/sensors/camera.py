@@ -28,7 +28,7 @@ import mujoco
 import numpy as np
 
 from russ_sim.scene.render import RGBDRenderer
-from russ_sim.sensors._camera_kernel import GAUSS_TABLE, add_rgb_noise, depth_model
+from russ_sim.sensors._camera_kernel import GAUSS_TABLE, depth_model, frame_from_gl
 from russ_sim.transforms import make_transform
 
 # Segmentation classes of the ground-truth label image.
@@ -145,6 +145,7 @@ class RGBDCamera:
         self.config = config
         self.K = intrinsics(model, config.camera, config.width, config.height)
         self._rgbd = RGBDRenderer(model, config.height, config.width)
+        self._true_depth = np.empty((config.height, config.width), dtype=np.float32)  # capture's scratch
         self._geom_class = _geom_classes(model)
         self._fov_mask = self._depth_fov_mask()
         self._last: RGBDFrame | None = None
@@ -181,15 +182,17 @@ class RGBDCamera:
 
     def capture(self, data: mujoco.MjData, rng: np.random.Generator, segmentation: bool = False) -> RGBDFrame:
         """Render a frame of the current state with sensor noise from `rng`."""
-        rgb, true_depth = self._rgbd.render(data, self.config.camera)
+        gl_rgb, gl_depth = self._rgbd.render_gl(data, self.config.camera)
+        a, seed = 0, 0
         if self.config.rgb_noise > 0:
             # Uniform integer noise with the configured standard deviation (a Gaussian
             # draw of 0.6 M values costs 6 ms; sensor noise this small is not told apart).
             a = int(round(self.config.rgb_noise * np.sqrt(3.0)))
-            noisy = np.empty_like(rgb)
-            add_rgb_noise(rgb, int(rng.integers(2**63)), a, noisy)
-            rgb = noisy
-        depth = self.sense_depth(true_depth, rng)
+            seed = int(rng.integers(2**63))
+        rgb = np.empty((*gl_depth.shape, 3), dtype=np.uint8)
+        # flip, metric depth and RGB noise in one pass (frame_from_gl)
+        frame_from_gl(gl_rgb, gl_depth, self._rgbd.depth_c, self._rgbd.depth_d, seed, a, rgb, self._true_depth)
+        depth = self.sense_depth(self._true_depth, rng)
         seg = self.render_segmentation(data) if segmentation else None
         self._last = RGBDFrame(float(data.time), rgb, depth, seg, self.K)
         return self._last
