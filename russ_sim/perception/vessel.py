@@ -87,9 +87,9 @@ class VesselSegmenter:
     @torch.inference_mode()
     def masks(self, images, stride: int = 1, batch: int = 8) -> list[np.ndarray]:
         """`mask(image, stride)` of every image, the net run on `batch` images at a time:
-        the same logits as one at a time, for 0.6× the time per image at batch 8 (measured,
-        one core, bf16). For the frames of a finished sweep (the 3D volume is compounded
-        after the scan)."""
+        the same logits as batch 1, for 0.6× the time per image at batch 8 (measured, one
+        core, bf16). For the frames of a finished sweep (the 3D volume is compounded after
+        the scan)."""
         if not (isinstance(batch, (int, np.integer)) and batch >= 1):
             raise ValueError(f"batch must be an integer >= 1, got {batch!r}")
         if not (isinstance(stride, (int, np.integer)) and stride >= 1):
@@ -128,12 +128,7 @@ class VesselSegmenter:
         stride × stride block (row r ↔ image row stride·r + (stride − 1)/2), the way
         tracked frames keep it: the logits are interpolated only there, not at full size
         and then thinned (a third of a frame's segmentation time on the twin)."""
-        image = check_bmode(image)
-        if not (isinstance(stride, (int, np.integer)) and stride >= 1):
-            raise ValueError(f"stride must be an integer >= 1, got {stride!r}")
-        if stride == 1:
-            return self(image)
-        return largest_blob((self._sample(self._run(image), image.shape, stride)[0, 0] > 0).numpy())
+        return self.masks([image], stride, batch=1)[0]
 
 
 def load_vessel_segmenter(weights: str | Path | None = None, precision: str = "auto") -> VesselSegmenter:
