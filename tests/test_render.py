@@ -2,10 +2,12 @@
 
 import os
 
+import mujoco
 import numpy as np
 import pytest
 
-from russ_sim.scene.render import make_renderer
+from russ_sim.scene import park_robot
+from russ_sim.scene.render import RGBDRenderer, make_renderer
 
 
 def test_kinect_renders_robot_and_phantom(scene):
@@ -35,3 +37,40 @@ def test_kinect_renders_robot_and_phantom(scene):
 def test_oversize_render_is_refused(scene_model):
     with pytest.raises(ValueError, match="offscreen buffer"):
         make_renderer(scene_model, 4000, 4000)
+
+
+def test_layered_render_is_the_single_pass_bit_for_bit(scene):
+    """The cached static layer + the robot alone give exactly the single-pass image and
+    depth buffer: robot in random poses (occluding the arm or not), parked, and the
+    phantom moved (the static layer is drawn again then, and only then)."""
+    m, d = scene
+    r = RGBDRenderer(m, 384, 512)
+    static_renders = []
+    render_gl = r.render_gl
+
+    def counting(data, camera, option=None):
+        static_renders.append(option is r._static_opt)
+        return render_gl(data, camera, option)
+
+    r.render_gl = counting
+    rng = np.random.default_rng(7)
+    q0 = d.qpos[:7].copy()
+    robot_pixels = []
+    for trial in range(8):
+        d.qpos[:7] = q0 + rng.normal(0.0, 0.4, 7)
+        moved = trial in (3, 6)
+        if moved:
+            d.mocap_pos[0, :2] += rng.uniform(-0.04, 0.04, 2)
+        if trial == 5:
+            park_robot(m, d)
+        mujoco.mj_forward(m, d)
+        n_before = sum(static_renders)
+        ref_rgb, ref_depth = (a.copy() for a in render_gl(d, "kinect"))
+        for _ in range(2):  # a changed static layer is drawn at its second frame (the first is a single pass)
+            rgb, depth = r.render_gl_layered(d, "kinect")
+            np.testing.assert_array_equal(rgb, ref_rgb)
+            np.testing.assert_array_equal(depth, ref_depth)
+        assert sum(static_renders) - n_before == (1 if trial == 0 or moved else 0)
+        robot_pixels.append(int((ref_depth != r._static_cache[m.camera("kinect").id][2]).sum()))
+    r.close()
+    assert min(robot_pixels) > 1000  # the robot was in view every time: the overlay was exercised

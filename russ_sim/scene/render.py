@@ -43,6 +43,16 @@ def make_renderer(model: mujoco.MjModel, height: int, width: int) -> mujoco.Rend
         raise _gl_error(exc) from exc
 
 
+STATIC_GROUPS = (0, 1)  # geom groups of the world, the table and the phantom (envs/scene.xml, assets/)
+MOVING_GROUPS = (2,)  # the robot's visual geoms
+
+
+def _group_option(groups: tuple[int, ...]) -> mujoco.MjvOption:
+    option = mujoco.MjvOption()
+    option.geomgroup[:] = [1 if g in groups else 0 for g in range(len(option.geomgroup))]
+    return option
+
+
 class RGBDRenderer:
     """Colour and metric depth of a fixed camera from ONE render pass.
 
@@ -50,6 +60,15 @@ class RGBDRenderer:
     single `mjr_render` halves the cost of an RGB-D frame on a CPU (Mesa llvmpipe).
     Depth is converted from MuJoCo's reversed-Z buffer with the same projection as
     `mujoco.Renderer` uses.
+
+    `render_gl_layered` gives the same buffers from a cached render of the geom groups
+    that rarely move (STATIC_GROUPS, drawn again once one of their geoms, the lights or the
+    camera moved and then stood still for a frame; while they move, a single pass) and a
+    render of the robot alone (MOVING_GROUPS) without the sky,
+    read back in its bounding box and laid over by depth. The scene has no shadows, no
+    reflections and no transparent visible geom, so every pixel is the nearest opaque
+    fragment of one of the two renders: the result equals a single pass (a test checks it
+    bit for bit). Measured at 512×384: the sky costs ~2.5 ms of a 12 ms pass.
     """
 
     def __init__(self, model: mujoco.MjModel, height: int, width: int, max_geom: int = 2000) -> None:
@@ -79,6 +98,12 @@ class RGBDRenderer:
         self.depth_d = np.float32(np.float32(-0.5) * d)
         self._rgb = np.empty((height, width, 3), dtype=np.uint8)
         self._depth = np.empty((height, width), dtype=np.float32)
+        self._static_opt = _group_option(STATIC_GROUPS)
+        self._moving_opt = _group_option(MOVING_GROUPS)
+        self._static_geoms = np.flatnonzero(np.isin(model.geom_group, STATIC_GROUPS))
+        self._moving_geoms = np.flatnonzero(np.isin(model.geom_group, MOVING_GROUPS))
+        self._static_cache: dict[int, tuple[np.ndarray, np.ndarray, np.ndarray]] = {}  # camera id: (key, rgb, depth)
+        self._static_seen: dict[int, np.ndarray] = {}  # camera id: the static layer's key at the last call
 
     def render(
         self, data: mujoco.MjData, camera: str, option: mujoco.MjvOption | None = None
@@ -105,6 +130,85 @@ class RGBDRenderer:
         mujoco.mjr_render(self._rect, self._scene, self._con)
         mujoco.mjr_readPixels(self._rgb, self._depth, self._rect, self._con)
         return self._rgb, self._depth
+
+    def render_gl_layered(self, data: mujoco.MjData, camera: str) -> tuple[np.ndarray, np.ndarray]:
+        """As render_gl with the default visibility, from the static layer and the robot
+        (see the class docstring). Same arrays, same layout."""
+        cid = self.model.camera(camera).id
+        key = self._static_key(data, cid)
+        cached = self._static_cache.get(cid)
+        if cached is None or not np.array_equal(cached[0], key):
+            seen, self._static_seen[cid] = self._static_seen.get(cid), key
+            if seen is None or not np.array_equal(seen, key):  # still moving: a layer would not be reused
+                return self.render_gl(data, camera)
+            rgb, depth = self.render_gl(data, camera, self._static_opt)
+            cached = self._static_cache[cid] = (key, rgb.copy(), depth.copy())
+        _, static_rgb, static_depth = cached
+        np.copyto(self._rgb, static_rgb)
+        np.copyto(self._depth, static_depth)
+        box = self._moving_box(data, cid)
+        if box is None:
+            return self._rgb, self._depth
+        left, bottom, w, h = box
+        self._cam.fixedcamid = cid
+        self._gl.make_current()
+        mujoco.mjv_updateScene(self.model, data, self._moving_opt, None, self._cam, mujoco.mjtCatBit.mjCAT_ALL,
+                               self._scene)
+        sky = mujoco.mjtRndFlag.mjRND_SKYBOX
+        old_sky = self._scene.flags[sky]
+        self._scene.flags[sky] = 0  # the static layer has it
+        try:
+            mujoco.mjr_render(self._rect, self._scene, self._con)
+        finally:
+            self._scene.flags[sky] = old_sky
+        rgb = np.empty((h, w, 3), dtype=np.uint8)
+        depth = np.empty((h, w), dtype=np.float32)
+        mujoco.mjr_readPixels(rgb, depth, mujoco.MjrRect(left, bottom, w, h), self._con)
+        # reversed Z: a larger buffer value is nearer (metric depth = depth_d / (buffer + depth_c), depth_d > 0)
+        out_rgb = self._rgb[bottom:bottom + h, left:left + w]
+        out_depth = self._depth[bottom:bottom + h, left:left + w]
+        nearer = depth > out_depth
+        out_rgb[nearer] = rgb[nearer]
+        out_depth[nearer] = depth[nearer]
+        return self._rgb, self._depth
+
+    def _static_key(self, data: mujoco.MjData, cid: int) -> np.ndarray:
+        """Everything the static layer's pixels depend on that can change between frames."""
+        g = self._static_geoms
+        return np.concatenate([data.geom_xpos[g].ravel(), data.geom_xmat[g].ravel(), self.model.geom_rgba[g].ravel(),
+                               data.light_xpos.ravel(), data.light_xdir.ravel(), data.cam_xpos[cid],
+                               data.cam_xmat[cid]])
+
+    def _moving_box(self, data: mujoco.MjData, cid: int) -> tuple[int, int, int, int] | None:
+        """GL rectangle (left, bottom, width, height) that holds every moving geom's bounding
+        sphere in the image, the whole image if one reaches behind the near plane, None if
+        none is in view."""
+        g = self._moving_geoms
+        if g.size == 0:
+            return None
+        W, H = self.width, self.height
+        r = self.model.geom_rbound[g]
+        if np.any(r <= 0):  # a plane: unbounded
+            return 0, 0, W, H
+        R = data.cam_xmat[cid].reshape(3, 3)
+        p = (data.geom_xpos[g] - data.cam_xpos[cid]) @ R  # camera axes: x right, y up, looking along −z
+        z = -p[:, 2]
+        near = self.model.vis.map.znear * self.model.stat.extent
+        if np.any(z - r <= near):
+            return 0, 0, W, H
+        f = 0.5 * H / np.tan(0.5 * np.radians(self.model.cam_fovy[cid]))
+        # x/z over the box [x ± r] × [z ± r] that holds the sphere: extremes at its corners
+        zs = np.stack([z - r, z + r])
+        xs = np.stack([p[:, 0] - r, p[:, 0] + r])
+        ys = np.stack([p[:, 1] - r, p[:, 1] + r])
+        u = np.concatenate([xs[i] / zs[j] for i in (0, 1) for j in (0, 1)]) * f + 0.5 * W
+        v = np.concatenate([ys[i] / zs[j] for i in (0, 1) for j in (0, 1)]) * f + 0.5 * H  # GL rows, bottom up
+        pad = 2  # pixel-centre conventions
+        left, right = max(0, int(np.floor(u.min())) - pad), min(W, int(np.ceil(u.max())) + pad)
+        bottom, top = max(0, int(np.floor(v.min())) - pad), min(H, int(np.ceil(v.max())) + pad)
+        if right <= left or top <= bottom:
+            return None
+        return left, bottom, right - left, top - bottom
 
     def render_segmentation(
         self, data: mujoco.MjData, camera: str, option: mujoco.MjvOption | None = None

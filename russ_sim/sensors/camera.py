@@ -182,7 +182,7 @@ class RGBDCamera:
 
     def capture(self, data: mujoco.MjData, rng: np.random.Generator, segmentation: bool = False) -> RGBDFrame:
         """Render a frame of the current state with sensor noise from `rng`."""
-        gl_rgb, gl_depth = self._rgbd.render_gl(data, self.config.camera)
+        gl_rgb, gl_depth = self._rgbd.render_gl_layered(data, self.config.camera)  # = render_gl, cheaper
         a, seed = 0, 0
         if self.config.rgb_noise > 0:
             # Uniform integer noise with the configured standard deviation (a Gaussian
