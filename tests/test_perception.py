@@ -42,6 +42,18 @@ def test_segment_dice_sees_an_axial_shift_that_the_whole_mask_dice_hides():
     assert segment_dice(ref, ref, 12, 0.5) == 1.0
 
 
+
+def test_segment_dice_does_not_score_a_sliver_past_an_occluded_stretch():
+    """The arm half hidden by the robot, with a few pixels showing past it (as in a case-2
+    stop): a flicker of 3 of those pixels is no motion, while a shift of the visible part is."""
+    ref = np.zeros((60, 260), bool)
+    ref[20:45, 150:190] = True  # the visible 40 px of the band
+    ref[30:33, 10:13] = True  # 9 px of its far end, the stretch between them occluded
+    cur = ref.copy()
+    cur[30, 10:13] = False  # the sliver's edge flickers
+    assert segment_dice(ref, cur, 10, 0.5) > 0.99
+    assert segment_dice(ref, np.roll(ref, 3, axis=1), 10, 0.5) < 0.95
+
 # --- tiny training run --------------------------------------------------------------------
 
 def test_tiny_training_run_reduces_the_loss():

@@ -38,7 +38,7 @@ def test_policy_info_hides_every_ground_truth_key():
 
 
 @pytest.mark.slow
-@pytest.mark.parametrize("seed, case", [(0, 1), (1, 1), (2, 2), (3, 2)])
+@pytest.mark.parametrize("seed, case", [(0, 1), (1, 1), (2, 2), (3, 2), (5, 2)])  # 5: a false stop in contact
 def test_episode_with_a_random_move(seed, case, monkeypatch):
     import russ_sim.bench.episode as ep
 
@@ -56,13 +56,11 @@ def test_episode_with_a_random_move(seed, case, monkeypatch):
     if s["e_mc_mm"][0] is not None:  # case 2: the robot in contact may hide the marker
         assert abs(s["e_mc_mm"][0] - s["e_mc_true_mm"][0]) < 1.0
     assert s["coverage"] >= 0.95
-    # The move is compensated at the junction. The twin's registration leaves 0.1–0.2 mm,
-    # about the frame-to-frame wobble of the reconstructed vessel itself, so the fine
-    # adjustment (Eq. 8–9) is held to "no worse than registration within that floor" here;
-    # over the stitching sweep it is lower on average (README).
+    # The move is compensated at the junction: the fine adjustment (Eq. 8–9) below the
+    # registration alone, below no compensation.
     g = s["stitch_gap_mm"]
+    assert g["fine"] < g["registration"] < g["none"], g
     assert g["registration"] < 0.05 * g["none"] and g["registration"] < 1.0, g
-    assert g["fine"] < g["registration"] + 0.1, g
     assert not s["safety_stop"] and s["force_max_N"] < res.policy.config.safety_force_n
     # The probe resumed where it stopped, on the phantom: the last frame before the move and
     # the first after it (a false alarm may leave a sweep without frames between them) image

@@ -16,7 +16,8 @@ Three additions make it hold up in the twin (measured, see MODEL_CARD.md):
     to the reference's extent); the trigger uses the smallest slice C_d. A slice holds
     the whole width of the arm, so noise along its edge averages out, while the end
     slices see the full axial shift. Slices with less than `min_fill` of the median
-    slice's visible reference pixels (occluded, or a sliver) are not scored.
+    visible reference pixels of the non-empty slices (occluded, or a sliver) are not
+    scored.
   * Sensor noise: the masks of the last `average_frames` frames are averaged (and so are
     those ending at frame i−j), and Eq. 6 is taken in its fuzzy-set form
     2·Σ min(a, b) / (Σa + Σb), equal to Eq. 6 on binary masks and 1 for identical soft
@@ -129,7 +130,10 @@ def segment_dice(ref: np.ndarray, cur: np.ndarray, segments: int, min_fill: floa
     n_ref = np.bincount(bins, a, segments)
     n_cur = np.bincount(bins, b, segments)
     n_both = np.bincount(bins, np.minimum(a, b), segments)
-    scored = n_ref >= min_fill * np.median(n_ref)
+    # the median over slices that hold reference pixels: with half of them occluded, a
+    # median of all would be ~0 and pass a sliver of a few pixels, whose Dice is noise
+    filled = n_ref > 0
+    scored = filled & (n_ref >= min_fill * np.median(n_ref[filled]))
     d = 2.0 * n_both[scored] / np.maximum(n_ref[scored] + n_cur[scored], 1e-9)
     return float(d.min()) if d.size else float("nan")
 
