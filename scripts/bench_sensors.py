@@ -55,6 +55,9 @@ def main() -> int:
     res = {}
     res["rgbd_capture_ms"] = _median_ms(lambda: cam.capture(data, rng), args.frames)
     res["rgbd_render_only_ms"] = _median_ms(lambda: cam._rgbd.render(data, cfg.camera), args.frames)
+    single = RGBDCamera(model, CameraConfig(layered=False))  # baseline: one pass of the whole scene
+    res["rgbd_capture_single_pass_ms"] = _median_ms(lambda: single.capture(data, rng), args.frames)
+    single.close()
     res["segmentation_ms"] = _median_ms(lambda: cam.render_segmentation(data), args.frames)
     cam.close()
 
@@ -108,9 +111,11 @@ def main() -> int:
         conf[name] = entry
     res["confidence"] = conf
     print(f"Sensors at default settings (median of {args.frames} frames, and the best frame)")
-    print(f"  RGB-D {cfg.width}x{cfg.height} capture (render + depth model + noise): "
+    print(f"  RGB-D {cfg.width}x{cfg.height} capture (layered render + depth model + noise): "
           f"{res['rgbd_capture_ms'][0]:.1f} ms (best {res['rgbd_capture_ms'][2]:.1f})   goal ≤ 25 ms")
-    print(f"    of which the one-pass RGB + depth render: {res['rgbd_render_only_ms'][0]:.1f} ms")
+    print(f"    the same with a single pass of the whole scene: {res['rgbd_capture_single_pass_ms'][0]:.1f} ms "
+          f"({res['rgbd_capture_ms'][0] / res['rgbd_capture_single_pass_ms'][0]:.2f}x); "
+          f"the single-pass render alone: {res['rgbd_render_only_ms'][0]:.1f} ms")
     print(f"  ground-truth segmentation (on request): {res['segmentation_ms'][0]:.1f} ms")
     print(f"  B-mode 375x550 (probe pressed on the arm): {res['bmode_ms'][0]:.1f} ms (best {res['bmode_ms'][2]:.1f})   goal ≤ 10 ms")
     labels = [("twin", "twin B-mode frame")] + [(f"twin{i + 2}", lab) for i, (lab, _) in enumerate(more_twins)]

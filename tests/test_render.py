@@ -7,7 +7,7 @@ import numpy as np
 import pytest
 
 from russ_sim.scene import park_robot
-from russ_sim.scene.render import RGBDRenderer, make_renderer
+from russ_sim.scene.render import RGBDRenderer, layering_blocker, make_renderer
 
 
 def test_kinect_renders_robot_and_phantom(scene):
@@ -74,3 +74,16 @@ def test_layered_render_is_the_single_pass_bit_for_bit(scene):
         robot_pixels.append(int((ref_depth != r._static_cache[m.camera("kinect").id][2]).sum()))
     r.close()
     assert min(robot_pixels) > 1000  # the robot was in view every time: the overlay was exercised
+
+
+def test_layering_is_refused_where_it_would_change_pixels(scene_model):
+    """Transparency or reflections tie a pixel to geoms of both layers: such a model gets
+    the single pass."""
+    assert layering_blocker(scene_model) is None
+    glass = mujoco.MjModel.from_xml_string("""
+    <mujoco><worldbody><geom type="box" size="1 1 1" rgba="1 1 1 0.5" group="1"/></worldbody></mujoco>""")
+    assert "transparent" in layering_blocker(glass)
+    mirror = mujoco.MjModel.from_xml_string("""
+    <mujoco><asset><material name="m" reflectance="0.3"/></asset>
+    <worldbody><geom type="plane" size="1 1 1" material="m"/></worldbody></mujoco>""")
+    assert "reflective" in layering_blocker(mirror)

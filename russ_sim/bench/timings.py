@@ -57,6 +57,12 @@ def component_timings(repeats: int = 10) -> dict:
     mujoco.mj_forward(m, d)
     out["control_overhead_ratio"] = out["env_step_no_render_ms"] / out["raw_mj_step_period_ms"]
     out["camera_rgbd_512x384_ms"] = _median_ms(lambda: env.camera.capture(d, np.random.default_rng(0)), repeats)
+    from russ_sim.sensors import CameraConfig, RGBDCamera
+
+    single = RGBDCamera(m, CameraConfig(layered=False))  # the baseline: one pass of the whole scene
+    out["camera_rgbd_single_pass_ms"] = _median_ms(lambda: single.capture(d, np.random.default_rng(0)), repeats)
+    single.close()
+    out["camera_layered_vs_single_pass_ratio"] = out["camera_rgbd_512x384_ms"] / out["camera_rgbd_single_pass_ms"]
     out["camera_still_1536x1152_ms"] = _median_ms(lambda: env.still_camera.capture(d, np.random.default_rng(0)), max(3, repeats // 3))
     frame = env.camera.capture(d, np.random.default_rng(0))
     # B-mode with the probe on the arm (placed kinematically above the artery is enough for timing)

@@ -47,6 +47,24 @@ STATIC_GROUPS = (0, 1)  # geom groups of the world, the table and the phantom (e
 MOVING_GROUPS = (2,)  # the robot's visual geoms
 
 
+def layering_blocker(model: mujoco.MjModel) -> str | None:
+    """Why the static/robot layering would not equal a single pass in this model (None:
+    it does): shadows, reflections, transparency or skins/flexes tie pixels of one layer
+    to geoms of the other."""
+    visible = np.isin(model.geom_group, STATIC_GROUPS + MOVING_GROUPS)
+    if model.vis.quality.shadowsize > 0 and np.any(model.light_castshadow):
+        return "a light casts shadows"
+    mat = model.geom_matid[visible]
+    mat = mat[mat >= 0]
+    if mat.size and np.any(model.mat_reflectance[mat] > 0):
+        return "a material is reflective"
+    if np.any(model.geom_rgba[visible, 3] < 1) or (mat.size and np.any(model.mat_rgba[mat, 3] < 1)):
+        return "a visible geom is transparent"
+    if model.nskin or model.nflex:
+        return "the model has skins or flexes (drawn outside the geom groups)"
+    return None
+
+
 def _group_option(groups: tuple[int, ...]) -> mujoco.MjvOption:
     option = mujoco.MjvOption()
     option.geomgroup[:] = [1 if g in groups else 0 for g in range(len(option.geomgroup))]
@@ -68,7 +86,8 @@ class RGBDRenderer:
     read back in its bounding box and laid over by depth. The scene has no shadows, no
     reflections and no transparent visible geom, so every pixel is the nearest opaque
     fragment of one of the two renders: the result equals a single pass (a test checks it
-    bit for bit). Measured at 512×384: the sky costs ~2.5 ms of a 12 ms pass.
+    bit for bit). A model where that does not hold (`layering_blocker`) gets the single
+    pass. Measured at 512×384: the sky costs ~2.5 ms of a 12 ms pass.
     """
 
     def __init__(self, model: mujoco.MjModel, height: int, width: int, max_geom: int = 2000) -> None:
@@ -104,6 +123,7 @@ class RGBDRenderer:
         self._moving_geoms = np.flatnonzero(np.isin(model.geom_group, MOVING_GROUPS))
         self._static_cache: dict[int, tuple[np.ndarray, np.ndarray, np.ndarray]] = {}  # camera id: (key, rgb, depth)
         self._static_seen: dict[int, np.ndarray] = {}  # camera id: the static layer's key at the last call
+        self.layering_blocker = layering_blocker(model)
 
     def render(
         self, data: mujoco.MjData, camera: str, option: mujoco.MjvOption | None = None
@@ -134,6 +154,8 @@ class RGBDRenderer:
     def render_gl_layered(self, data: mujoco.MjData, camera: str) -> tuple[np.ndarray, np.ndarray]:
         """As render_gl with the default visibility, from the static layer and the robot
         (see the class docstring). Same arrays, same layout."""
+        if self.layering_blocker is not None:
+            return self.render_gl(data, camera)
         cid = self.model.camera(camera).id
         key = self._static_key(data, cid)
         cached = self._static_cache.get(cid)

@@ -54,6 +54,7 @@ class CameraConfig:
     edge_threshold: float = 0.02  # depth jump to a 4-neighbour above this → invalid (mixed pixels)
     rgb_noise: float = 1.5  # Gaussian sensor noise, grey levels
     camera: str = "kinect"
+    layered: bool = True  # static layer cached + the robot alone (same pixels, cheaper; RGBDRenderer)
 
     def __post_init__(self) -> None:
         if not (isinstance(self.width, int) and isinstance(self.height, int)) or self.width <= 0 or self.height <= 0:
@@ -182,7 +183,8 @@ class RGBDCamera:
 
     def capture(self, data: mujoco.MjData, rng: np.random.Generator, segmentation: bool = False) -> RGBDFrame:
         """Render a frame of the current state with sensor noise from `rng`."""
-        gl_rgb, gl_depth = self._rgbd.render_gl_layered(data, self.config.camera)  # = render_gl, cheaper
+        render = self._rgbd.render_gl_layered if self.config.layered else self._rgbd.render_gl
+        gl_rgb, gl_depth = render(data, self.config.camera)
         a, seed = 0, 0
         if self.config.rgb_noise > 0:
             # Uniform integer noise with the configured standard deviation (a Gaussian
