@@ -111,3 +111,48 @@ def test_same_seed_same_summary():
         for k in ("wall_time_s", "vessel_masks_wall_s", "real_time_factor", "hand_eye_error_mm", "hand_eye_residual_mm"):
             s.pop(k)
     assert _close(a, b), (a, b)
+
+
+class _BandSegmenter:
+    """Arm masks of a fixed band, or of one jumping sideways at random every frame (an arm
+    the monitor never sees still)."""
+
+    def __init__(self, jumping: bool) -> None:
+        self.jumping = jumping
+        self.rng = np.random.default_rng(0)
+
+    def masks(self, rgb):
+        from russ_sim.perception.segmenter import SegmentationMasks
+
+        shift = int(self.rng.integers(0, 60)) if self.jumping else 0
+        arm = np.zeros(rgb.shape[:2], bool)
+        arm[150:230, 100 + shift:400 + shift] = True
+        return SegmentationMasks(arm, None)
+
+
+@pytest.mark.parametrize("jumping", [False, True])
+def test_wait_still_ends_when_the_arm_is_still_or_after_the_timeout(jumping):
+    """The stopped robot waits for a still arm (STILL_S of scores above T_dice) and
+    re-registers then; if the monitor never settles it re-registers after STILL_TIMEOUT_S
+    and says so, instead of holding the robot for the rest of the episode."""
+    from russ_sim.policy import MotionAwarePolicy
+    from russ_sim.policy.motion_aware import STILL_S, STILL_TIMEOUT_S, Phase
+
+    cfg = load_task("fast_scan", move_case=2, confidence_correction=False)
+    policy = MotionAwarePolicy(cfg, np.eye(3), np.eye(4), _BandSegmenter(jumping))
+    t0, dt = 20.0, 0.01
+    policy.phase, policy._phase_t = Phase.WAIT_STILL, t0
+    pose = np.array([0.5, 0.0, 0.2, 1.0, 0.0, 0.0, 0.0])
+    obs = {"probe_pose": pose, "wrench": np.zeros(6), "rgb": np.zeros((384, 512, 3), np.uint8),
+           "depth": np.zeros((384, 512), np.float32)}
+    t = t0
+    while policy.phase is Phase.WAIT_STILL and t < t0 + 2 * STILL_TIMEOUT_S:
+        t = round(t + dt, 6)
+        policy.act({**obs, "time": np.array([t])}, {})
+    assert policy.phase is Phase.REREGISTER
+    timeouts = [e for e in policy.events if e.kind == "still_timeout"]
+    if jumping:
+        assert t == pytest.approx(t0 + STILL_TIMEOUT_S, abs=0.1) and len(timeouts) == 1
+    else:  # the history of Eq. 6 (j + averaged frames) fills, then STILL_S of still scores
+        history_s = (cfg.dice_lag_frames + 3) * cfg.camera_every * dt
+        assert STILL_S <= t - t0 <= STILL_S + history_s + 0.2 and not timeouts

@@ -2,7 +2,7 @@
 
     register CT→camera → plan → approach → scan with force (+ confidence correction, Eq. 4–5)
       → Dice monitor (Eq. 6) → stop (case 1: retract out of view; case 2: stay, no force)
-      → wait until the arm is still → re-register (T_mc) → e_mc check (Eq. 7, < 1 cm)
+      → wait until the arm is still (at most STILL_TIMEOUT_S) → re-register (T_mc) → e_mc check (Eq. 7, < 1 cm)
       → back to the break point → scan on … → finish (retract)
 
 It reads only observations, the CT template (assets), the camera's intrinsics and the
@@ -31,6 +31,10 @@ SETTLE_S = 0.3  # the force must stay near the target this long before the scan 
 SETTLE_TOL_N = 0.5  # |F − F_d| counted as settled (junction frames must be steady, not the landing transient)
 SETTLE_MAX_S = 3.0  # start anyway after this long in contact (logged)
 STILL_S = 1.0  # the arm must look still for this long before re-registration
+# Longest wait for a still arm (ours): past it the arm is re-registered as it is, and the
+# e_mc check (Eq. 7) decides whether the sweep may resume; a monitor that never settles
+# must not hold the robot forever.
+STILL_TIMEOUT_S = 10.0
 ONSET_MARGIN_S = 0.4  # frames this much older than the trigger's onset estimate are dropped too
 FRAME_STEP_M = 0.0005  # tracked frames kept every 0.5 mm of probe travel
 FRAME_STRIDE = 2  # tracked images kept at 0.2 mm per pixel
@@ -403,6 +407,9 @@ class MotionAwarePolicy:
                 elif np.isfinite(check.dice):
                     self._still_since = None
                 if self._still_since is not None and t - self._still_since >= STILL_S:
+                    self._enter(Phase.REREGISTER, t)
+                elif t - self._phase_t >= STILL_TIMEOUT_S:
+                    self.log(t, "still_timeout", waited_s=round(t - self._phase_t, 3))
                     self._enter(Phase.REREGISTER, t)
         elif ph is Phase.REREGISTER:
             if self._pending_T_mc is None and self._collect_depth(obs, t) and self._new_camera_frame(t):
