@@ -1,12 +1,13 @@
 """Headless rendering of the scene camera (EGL by default without a display)."""
 
+import copy
 import os
 
 import mujoco
 import numpy as np
 import pytest
 
-from russ_sim.scene import park_robot
+from russ_sim.scene import park_robot, reset_to_home
 from russ_sim.scene.render import RGBDRenderer, layering_blocker, make_renderer
 
 
@@ -39,11 +40,14 @@ def test_oversize_render_is_refused(scene_model):
         make_renderer(scene_model, 4000, 4000)
 
 
-def test_layered_render_is_the_single_pass_bit_for_bit(scene):
+def test_layered_render_is_the_single_pass_bit_for_bit(scene_model):
     """The cached static layer + the robot alone give exactly the single-pass image and
     depth buffer: robot in random poses (occluding the arm or not), parked, and the
-    phantom moved (the static layer is drawn again then, and only then)."""
-    m, d = scene
+    phantom moved (the static layer is drawn again then, and only then), then a visual
+    edit of the model."""
+    m = copy.deepcopy(scene_model)  # its visuals are edited below
+    d = mujoco.MjData(m)
+    reset_to_home(m, d)
     r = RGBDRenderer(m, 384, 512)
     static_renders = []
     render_gl = r.render_gl
@@ -72,6 +76,14 @@ def test_layered_render_is_the_single_pass_bit_for_bit(scene):
             np.testing.assert_array_equal(depth, ref_depth)
         assert sum(static_renders) - n_before == (1 if trial == 0 or moved else 0)
         robot_pixels.append(int((ref_depth != r._static_cache[m.camera("kinect").id][2]).sum()))
+    # a visual edit of the model (the table's colour, the field of view) is seen too
+    m.mat_rgba[m.geom_matid[m.geom("table").id]] = (0.2, 0.3, 0.4, 1.0)
+    m.cam_fovy[m.camera("kinect").id] += 5.0
+    ref_rgb, ref_depth = (a.copy() for a in render_gl(d, "kinect"))
+    for _ in range(2):
+        rgb, depth = r.render_gl_layered(d, "kinect")
+        np.testing.assert_array_equal(rgb, ref_rgb)
+        np.testing.assert_array_equal(depth, ref_depth)
     r.close()
     assert min(robot_pixels) > 1000  # the robot was in view every time: the overlay was exercised
 
@@ -81,9 +93,16 @@ def test_layering_is_refused_where_it_would_change_pixels(scene_model):
     the single pass."""
     assert layering_blocker(scene_model) is None
     glass = mujoco.MjModel.from_xml_string("""
-    <mujoco><worldbody><geom type="box" size="1 1 1" rgba="1 1 1 0.5" group="1"/></worldbody></mujoco>""")
+    <mujoco><visual><quality offsamples="0"/></visual>
+    <worldbody><geom type="box" size="1 1 1" rgba="1 1 1 0.5" group="1"/></worldbody></mujoco>""")
     assert "transparent" in layering_blocker(glass)
     mirror = mujoco.MjModel.from_xml_string("""
-    <mujoco><asset><material name="m" reflectance="0.3"/></asset>
+    <mujoco><visual><quality offsamples="0"/></visual><asset><material name="m" reflectance="0.3"/></asset>
     <worldbody><geom type="plane" size="1 1 1" material="m"/></worldbody></mujoco>""")
     assert "reflective" in layering_blocker(mirror)
+    msaa = copy.deepcopy(scene_model)
+    msaa.vis.quality.offsamples = 4  # edge pixels blend the robot with what is behind it
+    assert "multisampling" in layering_blocker(msaa)
+    site = mujoco.MjModel.from_xml_string("""
+    <mujoco><visual><quality offsamples="0"/></visual><worldbody><site name="s" size="0.1" group="0"/></worldbody></mujoco>""")
+    assert "site" in layering_blocker(site)

@@ -49,17 +49,27 @@ MOVING_GROUPS = (2,)  # the robot's visual geoms
 
 def layering_blocker(model: mujoco.MjModel) -> str | None:
     """Why the static/robot layering would not equal a single pass in this model (None:
-    it does): shadows, reflections, transparency or skins/flexes tie pixels of one layer
-    to geoms of the other."""
+    it does): shadows, multisampling, reflections or transparency tie pixels of one layer
+    to geoms of the other, and sites, tendons, rangefinder rays, skins and flexes are drawn
+    outside the geom groups that split the layers."""
     visible = np.isin(model.geom_group, STATIC_GROUPS + MOVING_GROUPS)
+    shown = STATIC_GROUPS + MOVING_GROUPS  # MjvOption's default groups, for sites and tendons too
     if model.vis.quality.shadowsize > 0 and np.any(model.light_castshadow):
         return "a light casts shadows"
+    if model.vis.quality.offsamples > 0:
+        return "multisampling blends edge pixels of both layers"
     mat = model.geom_matid[visible]
     mat = mat[mat >= 0]
     if mat.size and np.any(model.mat_reflectance[mat] > 0):
         return "a material is reflective"
     if np.any(model.geom_rgba[visible, 3] < 1) or (mat.size and np.any(model.mat_rgba[mat, 3] < 1)):
         return "a visible geom is transparent"
+    if np.any(np.isin(model.site_group, shown) & (model.site_rgba[:, 3] > 0)):
+        return "a site is drawn (it belongs to neither layer)"
+    if model.ntendon and np.any(np.isin(model.tendon_group, shown)):
+        return "tendons are drawn (they belong to neither layer)"
+    if np.any(model.sensor_type == mujoco.mjtSensor.mjSENS_RANGEFINDER):
+        return "rangefinder rays are drawn (they belong to neither layer)"
     if model.nskin or model.nflex:
         return "the model has skins or flexes (drawn outside the geom groups)"
     return None
@@ -72,7 +82,7 @@ def _group_option(groups: tuple[int, ...]) -> mujoco.MjvOption:
 
 
 class RGBDRenderer:
-    """Colour and metric depth of a fixed camera from ONE render pass.
+    """Colour and metric depth of a fixed camera, both from each render pass.
 
     `mujoco.Renderer` renders the scene again for depth; reading both buffers after a
     single `mjr_render` halves the cost of an RGB-D frame on a CPU (Mesa llvmpipe).
@@ -86,8 +96,9 @@ class RGBDRenderer:
     read back in its bounding box and laid over by depth. The scene has no shadows, no
     reflections and no transparent visible geom, so every pixel is the nearest opaque
     fragment of one of the two renders: the result equals a single pass (a test checks it
-    bit for bit). A model where that does not hold (`layering_blocker`) gets the single
-    pass. Measured at 512×384: the sky costs ~2.5 ms of a 12 ms pass.
+    bit for bit; where a robot surface lies exactly at a static one's depth the static
+    pixel wins, which a single pass leaves to the draw order). A model where that does
+    not hold (`layering_blocker`) gets the single pass. Measured at 512×384: the sky costs ~2.5 ms of a 12 ms pass.
     """
 
     def __init__(self, model: mujoco.MjModel, height: int, width: int, max_geom: int = 2000) -> None:
@@ -122,7 +133,7 @@ class RGBDRenderer:
         self._static_geoms = np.flatnonzero(np.isin(model.geom_group, STATIC_GROUPS))
         self._moving_geoms = np.flatnonzero(np.isin(model.geom_group, MOVING_GROUPS))
         self._static_cache: dict[int, tuple[np.ndarray, np.ndarray, np.ndarray]] = {}  # camera id: (key, rgb, depth)
-        self._static_seen: dict[int, np.ndarray] = {}  # camera id: the static layer's key at the last call
+        self._static_seen: dict[int, np.ndarray] = {}  # camera id: the key of the last call that missed the cache
         self.layering_blocker = layering_blocker(model)
 
     def render(
@@ -160,6 +171,9 @@ class RGBDRenderer:
         key = self._static_key(data, cid)
         cached = self._static_cache.get(cid)
         if cached is None or not np.array_equal(cached[0], key):
+            self.layering_blocker = layering_blocker(self.model)  # the model may have been edited
+            if self.layering_blocker is not None:
+                return self.render_gl(data, camera)
             seen, self._static_seen[cid] = self._static_seen.get(cid), key
             if seen is None or not np.array_equal(seen, key):  # still moving: a layer would not be reused
                 return self.render_gl(data, camera)
@@ -195,11 +209,17 @@ class RGBDRenderer:
         return self._rgb, self._depth
 
     def _static_key(self, data: mujoco.MjData, cid: int) -> np.ndarray:
-        """Everything the static layer's pixels depend on that can change between frames."""
-        g = self._static_geoms
-        return np.concatenate([data.geom_xpos[g].ravel(), data.geom_xmat[g].ravel(), self.model.geom_rgba[g].ravel(),
-                               data.light_xpos.ravel(), data.light_xdir.ravel(), data.cam_xpos[cid],
-                               data.cam_xmat[cid]])
+        """Everything the static layer's pixels depend on that can change between frames:
+        the poses of its geoms, the lights and the camera, and the model's visual fields a
+        caller may edit (colours, materials, sizes, lights, field of view)."""
+        m, g = self.model, self._static_geoms
+        mat = m.geom_matid[g]
+        parts = [data.geom_xpos[g], data.geom_xmat[g], m.geom_rgba[g], mat, m.geom_size[g], m.geom_type[g],
+                 m.geom_dataid[g], m.mat_rgba, m.mat_emission, m.mat_specular, m.mat_shininess, m.light_active,
+                 m.light_diffuse, m.light_ambient, m.light_specular, data.light_xpos, data.light_xdir,
+                 data.cam_xpos[cid], data.cam_xmat[cid], m.cam_fovy[cid:cid + 1], m.vis.headlight.ambient,
+                 m.vis.headlight.diffuse, m.vis.headlight.specular]
+        return np.concatenate([np.asarray(a, dtype=np.float64).ravel() for a in parts])
 
     def _moving_box(self, data: mujoco.MjData, cid: int) -> tuple[int, int, int, int] | None:
         """GL rectangle (left, bottom, width, height) that holds every moving geom's bounding
@@ -212,6 +232,8 @@ class RGBDRenderer:
         r = self.model.geom_rbound[g]
         if np.any(r <= 0):  # a plane: unbounded
             return 0, 0, W, H
+        if self.model.cam_projection[cid] != 0 or np.any(self.model.cam_sensorsize[cid] > 0):
+            return 0, 0, W, H  # orthographic, or given intrinsics: the box below assumes the fovy pinhole
         R = data.cam_xmat[cid].reshape(3, 3)
         p = (data.geom_xpos[g] - data.cam_xpos[cid]) @ R  # camera axes: x right, y up, looking along −z
         z = -p[:, 2]
