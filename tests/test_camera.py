@@ -186,3 +186,16 @@ def test_projection_matches_rendering(scene):
 def test_bad_resolution_is_refused(w, h):
     with pytest.raises(ValueError, match="resolution"):
         CameraConfig(width=w, height=h)
+
+
+def test_layered_capture_is_the_single_pass_capture(scene):
+    """The default (layered) camera and one that renders the whole scene in one pass give
+    the same frames for the same seed, noise included."""
+    m, d = scene
+    layered, single = RGBDCamera(m, CameraConfig()), RGBDCamera(m, CameraConfig(layered=False))
+    for seed in (0, 1, 2):  # single pass, then the static layer drawn, then reused
+        f, g = layered.capture(d, np.random.default_rng(seed)), single.capture(d, np.random.default_rng(seed))
+        np.testing.assert_array_equal(f.rgb, g.rgb)
+        np.testing.assert_array_equal(f.depth, g.depth)
+    layered.close()
+    single.close()
