@@ -39,16 +39,23 @@ def cmd_run(args: argparse.Namespace) -> int:
         import yaml
 
         overrides[key] = yaml.safe_load(value)
+    if args.sensors == "process":  # unless --set chose otherwise
+        overrides.setdefault("sensor_latency_frames", 1)
+        overrides.setdefault("sensor_process", True)
     try:
         config = load_task(args.task, **overrides)
     except (ValueError, TypeError) as exc:
         raise SystemExit(f"russ-sim run: {exc}") from None
+    # one core each for this process and the sensor process (measured best: 0.89-0.92x vs 0.71x with two)
+    threads = args.threads if args.threads is not None else (1 if config.sensor_process else cpu_count())
     out = Path(args.out) if args.out else Path("runs") / f"{config.name}_seed{args.seed}"
+    where = ("in a second process, each frame observed one frame period after its exposure" if config.sensor_process
+             else "in this process" + (", one frame period late" if config.sensor_latency_frames else ""))
     print(f"russ-sim run: task {config.name} (case {config.move_case}, {config.moves} move(s)), seed {args.seed}; "
           f"sensors: camera {config.control_hz / config.camera_every:.1f} fps, ultrasound "
-          f"{config.control_hz / config.ultrasound_every:.0f} fps ...", flush=True)
+          f"{config.control_hz / config.ultrasound_every:.0f} fps, rendered {where} ...", flush=True)
     res = run_episode(seed=args.seed, config=config, out_dir=out, progress=not args.quiet, record=not args.no_record,
-                      threads=args.threads)
+                      threads=threads)
     print_summary(res.summary)
     print(f"  wrote {out}/summary.json, episode.png, volume.nrrd (+ _vessel)" + ("" if args.no_record else ", episode.rrd"))
     return 0 if res.summary["sweep_complete"] else 1
@@ -301,8 +308,13 @@ def main(argv: list[str] | None = None) -> int:
     run.add_argument("--set", action="append", metavar="KEY=VALUE", help="override a TaskConfig field (repeatable)")
     run.add_argument("--no-record", action="store_true", help="skip the Rerun recording")
     run.add_argument("--quiet", action="store_true", help="no progress bar")
-    run.add_argument("--threads", type=int, default=cpu_count(),
-                     help=f"cores torch and numba may use (default: all, {cpu_count()} here)")
+    run.add_argument("--threads", type=int, default=None,
+                     help=f"cores torch and numba may use in this process (default: 1 with --sensors process, "
+                          f"else all, {cpu_count()} here)")
+    run.add_argument("--sensors", choices=("process", "inline"), default="process",
+                     help="process (default): cameras and ultrasound render in a second process, frames one "
+                          "period late (sensor_latency_frames=1, sensor_process=true); inline: in this process, "
+                          "at once (the env's default)")
     run.set_defaults(func=cmd_run)
     sw = sub.add_parser("sweep", help="a paper experiment over many episodes (local pool or Ray), resumable, with a report")
     sw.add_argument("experiment", nargs="?", help="segmentation, icp-convergence, icp-crop, confidence, motion, stitching")

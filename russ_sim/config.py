@@ -40,6 +40,12 @@ class TaskConfig:
     # --- sensors
     camera_width: int = 512
     camera_height: int = 384
+    # Each sensor's frame is observed this many of its frame periods after its exposure (0 or
+    # 1: camera 30 ms, ultrasound 20 ms; the full-resolution still one camera period).
+    sensor_latency_frames: int = 0
+    # At latency 1, render the sensors in a second process (russ_sim/sensors/server.py) while
+    # the caller works on the frames before: the same frames as rendering the state in-process.
+    sensor_process: bool = False
     depth_noise: bool = True
     observe_rgb: bool = True
     observe_depth: bool = True
@@ -121,6 +127,10 @@ class TaskConfig:
             raise ValueError("camera_width and camera_height must be integers")
         if not (isinstance(self.still_width, int) and self.still_width % 4 == 0 and 0 < self.still_width <= 2048):
             raise ValueError(f"still_width must be a multiple of 4 in (0, 2048] (4:3 still), got {self.still_width!r}")
+        if self.sensor_latency_frames not in (0, 1):
+            raise ValueError(f"sensor_latency_frames must be 0 or 1, got {self.sensor_latency_frames!r}")
+        if self.sensor_process and self.sensor_latency_frames != 1:
+            raise ValueError("sensor_process needs sensor_latency_frames=1 (a frame arrives a period after exposure)")
         if self.still_every_s < 0:
             raise ValueError(f"still_every_s must be >= 0 (0 = no stills), got {self.still_every_s}")
         if self.mask_backend not in MASK_BACKENDS:

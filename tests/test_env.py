@@ -149,3 +149,68 @@ def test_make_vec_async_runs():
         obs, rew, term, trunc, info = envs.step(np.zeros((2, 7)))
     assert obs["probe_pose"].shape == (2, 7) and rew.shape == (2,)
     envs.close()
+
+
+def _delayed_run(steps=14, **kw):
+    """Observations and the state after each step of an env that holds its pose."""
+    from russ_sim.envs.scan_env import ScanEnv
+
+    from russ_sim.bench.contact import approach, phantom_pose, probe_down_quat, skin_point
+    from russ_sim.phantom import ArmPhantom
+
+    env = ScanEnv(task="static_scan", sensor_latency_frames=1, still_every_s=0.0, **kw)
+    env.reset(seed=3)
+    R, p = phantom_pose(env.model, env.data)
+    on_skin = skin_point(ArmPhantom(), R, p, -0.12, 0.0)
+    approach(env.loop, on_skin, probe_down_quat(R), 5.0)  # pressed on the arm (outside the env's steps)
+    a = np.concatenate([on_skin, quat_to_rotvec(probe_down_quat(R)), [5.0]])
+    out = []
+    for k in range(steps):
+        a[:3] = on_skin + R[:, 0] * 0.0005 * k  # slide along the arm: every frame images other tissue
+        obs, *_ = env.step(a)
+        d = env.data
+        out.append((obs, (d.qpos.copy(), d.mocap_pos.copy(), d.mocap_quat.copy(), d.time)))
+    env.close()
+    return out, env.config
+
+
+def test_delayed_sensors_show_the_state_one_frame_period_before():
+    """With sensor_latency_frames=1 the B-mode observed at an ultrasound tick is the render
+    of the state at the tick before (one period, 20 ms), not of the current one."""
+    import mujoco
+
+    from russ_sim.scene import build_model
+    from russ_sim.sensors import UltrasoundProbe
+
+    run, cfg = _delayed_run()
+    m = build_model()
+    d = mujoco.MjData(m)
+    probe = UltrasoundProbe(m)
+    every = cfg.ultrasound_every
+    checked = 0
+    for k in range(every + 1, len(run)):
+        step = k + 2  # reset leaves the env at step 1; run[k] is after step k + 2
+        if step % every:
+            continue
+        qpos, mpos, mquat, t = run[k - every][1]
+        d.qpos[:], d.mocap_pos[:], d.mocap_quat[:], d.time = qpos, mpos, mquat, t
+        mujoco.mj_kinematics(m, d)
+        np.testing.assert_array_equal(run[k][0]["bmode"], probe.render(d).image)
+        now = run[k][1]
+        d.qpos[:], d.time = now[0], now[3]
+        mujoco.mj_kinematics(m, d)
+        assert not np.array_equal(run[k][0]["bmode"], probe.render(d).image)
+        checked += 1
+    assert checked >= 4
+
+
+def test_sensor_process_gives_the_in_process_frames():
+    """The sensor process renders the same frames as the env's own delayed sensors (same
+    seed, same steps), and a process-only option without the latency is refused."""
+    inline, _ = _delayed_run(steps=10)
+    remote, _ = _delayed_run(steps=10, sensor_process=True)
+    for (a, _), (b, _) in zip(inline[3:], remote[3:]):  # after the reset frames
+        for key in ("rgb", "depth", "bmode"):
+            np.testing.assert_array_equal(a[key], b[key])
+    with pytest.raises(ValueError, match="sensor_latency_frames=1"):
+        gym.make("russ_sim/StaticScan-v0", sensor_process=True)

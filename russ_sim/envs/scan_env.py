@@ -12,6 +12,7 @@ kinematics, wrench from joint torques, joint states). Ground truth goes to `info
 
 from __future__ import annotations
 
+import multiprocessing as mp
 from typing import Any
 
 import gymnasium as gym
@@ -68,7 +69,22 @@ class ScanEnv(gym.Env):
         if c.still_every:
             self.still_camera = RGBDCamera(self.model, CameraConfig(
                 width=c.still_width, height=c.still_width * 3 // 4, depth_noise=c.depth_noise))
+        # ultrasound first: when both tick, its shorter period's frame is queued first
+        self._streams = tuple(k for k, on in (("us", True), ("camera", self.camera is not None),
+                                              ("still", self.still_camera is not None)) if on)
+        self._every = {"camera": c.camera_every, "still": c.still_every, "us": c.ultrasound_every}
+        self._snapshots = {k: mujoco.MjData(self.model) for k in self._streams} if c.sensor_latency_frames else {}
+        self._pending: dict = {}  # stream: its exposed frame (in-process) or None (in the sensor process)
+        self._server = None
         self.ultrasound = UltrasoundProbe(self.model, UltrasoundConfig(fps=c.control_hz / c.ultrasound_every))
+        # a daemonic process (e.g. an AsyncVectorEnv worker) may not start one: in-process then
+        if c.sensor_process and not mp.current_process().daemon:
+            from russ_sim.sensors.server import SensorServer
+
+            cam, still = (None if x is None else x.config for x in (self.camera, self.still_camera))
+            self._server = SensorServer(cam, still, self.ultrasound.config, c.ground_truth_masks,
+                                        None if self.camera is None else self.camera.K,
+                                        None if self.still_camera is None else self.still_camera.K)
         self._viewer = None
         self.observation_space = self._make_observation_space()
         self.action_space = self._make_action_space()
@@ -215,25 +231,97 @@ class ScanEnv(gym.Env):
         return Target(a[:3].copy(), rotvec_to_quat(a[3:6]), float(a[6]))
 
     def _sense(self, force: bool = False) -> None:
+        """Sensor frames for this step. Latency 0: each sensor that ticks now renders the
+        state now. Latency 1: a sensor that ticks now delivers the frame it exposed one
+        period ago (rendered meanwhile: in the sensor process, or in-process at exposure)
+        and exposes the next. At reset (force) every sensor renders the reset state at
+        once, and (latency 1) exposes it again for its first delivery."""
         c = self.config
         self._still = None
-        if self.camera is not None and (force or self._steps % c.camera_every == 0):
-            self._frame = self.camera.capture(self.data, self.np_random, segmentation=c.ground_truth_masks)
-            if c.ground_truth_masks:
+        for stream in self._streams:
+            if force:
+                if stream in self._pending:
+                    self._take(stream)  # a frame of the last episode: dropped
+                self._apply_one(stream, self._render_now(stream))
+                if c.sensor_latency_frames:
+                    self._expose(stream)
+                continue
+            if self._steps % self._every[stream]:
+                continue
+            if c.sensor_latency_frames == 0:
+                self._apply_one(stream, self._render_now(stream))
+                continue
+            if stream in self._pending:
+                self._apply_one(stream, self._take(stream))
+            self._expose(stream)
+
+    def _seed(self, stream: str) -> int:
+        return int(self.np_random.integers(2**63)) if stream != "us" else 0  # drawn here, in order
+
+    def _remote(self, stream: str) -> bool:
+        # the still (1 Hz) renders here: the sensor process has the larger share already
+        return self._server is not None and stream != "still"
+
+    def _render_now(self, stream: str):
+        if self._remote(stream):
+            self._server.submit(stream, self._state(), self._seed(stream))
+            return self._server.collect(stream)
+        if self.config.sensor_latency_frames:  # a frame's own generator, as the sensor process uses
+            return self._render(stream, self.data, np.random.default_rng(self._seed(stream)))
+        return self._render(stream, self.data, self.np_random)
+
+    def _expose(self, stream: str) -> None:
+        seed = self._seed(stream)
+        if self._remote(stream):
+            self._server.submit(stream, self._state(), seed)
+            self._pending[stream] = None
+        else:
+            # the positions of this instant, as the sensor process computes them (mj_step
+            # leaves data's kinematics at the start of its step)
+            snap = self._snapshots[stream]
+            mujoco.mj_copyData(snap, self.model, self.data)
+            mujoco.mj_kinematics(self.model, snap)
+            mujoco.mj_camlight(self.model, snap)
+            self._pending[stream] = self._render(stream, snap, np.random.default_rng(seed))
+
+    def _take(self, stream: str):
+        frame = self._pending.pop(stream)
+        return self._server.collect(stream) if self._remote(stream) else frame
+
+    def _render(self, stream: str, data: mujoco.MjData, rng: np.random.Generator):
+        if stream == "us":
+            return self.ultrasound.render(data)
+        if stream == "camera":
+            return self.camera.capture(data, rng, segmentation=self.config.ground_truth_masks)
+        return self.still_camera.capture(data, rng)
+
+    def _state(self) -> tuple:
+        d = self.data
+        return (float(d.time), d.qpos.copy(), d.mocap_pos.copy(), d.mocap_quat.copy())
+
+    def _apply_one(self, stream: str, frame) -> None:
+        self._apply((frame if stream == "camera" else None, frame if stream == "still" else None,
+                     frame if stream == "us" else None))
+
+    def _apply(self, frames: tuple) -> None:
+        frame, still, bframe = frames
+        if frame is not None:
+            self._frame = frame
+            if self.config.ground_truth_masks:
                 from russ_sim.sensors.camera import SEG_CLASSES
 
-                seg = self._frame.segmentation
+                seg = frame.segmentation
                 self._masks = (seg == SEG_CLASSES["arm"], seg == SEG_CLASSES["robot"])
-        if self.still_camera is not None and (force or self._steps % c.still_every == 0):
-            self._still = self.still_camera.capture(self.data, self.np_random)
-        if force or self._steps % c.ultrasound_every == 0:
-            self._bframe = self.ultrasound.render(self.data)
-            m = self._bframe.vessel_mask
+        if still is not None:
+            self._still = still
+        if bframe is not None:
+            self._bframe = bframe
+            m = bframe.vessel_mask
             cols = np.nonzero(m.any(axis=0))[0]
             rows = np.nonzero(m.any(axis=1))[0]
             self._vessel_in_view = bool(
                 cols.size and cols[0] > 2 and cols[-1] < m.shape[1] - 3 and rows[-1] < m.shape[0] - 3
-                and self._bframe.coupled[cols].all())
+                and bframe.coupled[cols].all())
 
     def _observation(self) -> dict:
         c = self.config
@@ -322,6 +410,9 @@ class ScanEnv(gym.Env):
         if self._viewer is not None:
             self._viewer.close()
             self._viewer = None
+        if self._server is not None:
+            self._server.close()
+            self._server = None
         for cam in (self.camera, self.still_camera):
             if cam is not None:
                 cam.close()

@@ -13,6 +13,7 @@ then), `fine_adjustment`. Every event is logged with its sim time.
 
 from __future__ import annotations
 
+from collections import deque
 from enum import Enum
 from typing import NamedTuple
 
@@ -193,6 +194,7 @@ class MotionAwarePolicy:
         self._depths: list[np.ndarray] = []  # depth frames of this phase, for the registration cloud
         self._roll_history: list[tuple[float, np.ndarray]] = []  # (time, roll before) of each correction
         self._now = 0.0
+        self._poses: deque = deque(maxlen=8)  # the last observations' probe poses
         self._reset_triggers()
 
     def log(self, t: float, kind: str, **detail) -> None:
@@ -330,6 +332,7 @@ class MotionAwarePolicy:
         self._now = t
         pose = obs["probe_pose"]
         p_now, R_now = pose[:3], quat_to_mat(pose[3:])
+        self._poses.append((p_now.copy(), R_now.copy()))  # for the pose a delayed B-mode was exposed at
         if self._home is None:
             self._home = (p_now.copy(), R_now.copy())
             self._target = (p_now.copy(), R_now.copy(), 0.0)
@@ -490,7 +493,9 @@ class MotionAwarePolicy:
                 self._resume_pose = None
         self._target = (p, R, c.scan_force_n)
         if self._new_us_frame(t):
-            self._record_frame(obs, t, p_now, R_now)
+            lag = c.sensor_latency_frames * c.ultrasound_every  # steps since the frame's exposure
+            p_us, R_us = self._poses[max(0, len(self._poses) - 1 - lag)]
+            self._record_frame(obs, t - lag * self.dt, p_us, R_us)
             if c.confidence_correction and t - self._last_conf_t >= c.confidence_every_s:
                 self._last_conf_t = t
                 conf = confidence_map(obs["bmode"])
