@@ -209,7 +209,7 @@ def test_sensor_process_gives_the_in_process_frames():
     seed, same steps), and a process-only option without the latency is refused."""
     inline, _ = _delayed_run(steps=10)
     remote, _ = _delayed_run(steps=10, sensor_process=True)
-    for (a, _), (b, _) in zip(inline[3:], remote[3:]):  # after the reset frames
+    for (a, _), (b, _) in zip(inline, remote):
         for key in ("rgb", "depth", "bmode"):
             np.testing.assert_array_equal(a[key], b[key])
     with pytest.raises(ValueError, match="sensor_latency_frames=1"):

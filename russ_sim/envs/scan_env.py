@@ -5,6 +5,8 @@ controller's target (probe pose + contact force); the loop runs the law and 10 p
 steps; the phantom follows its move schedule at every physics step. Sensors render at
 their own rates, as integer divisors of the control rate (US 50 fps → every 2 steps;
 Kinect 30 fps → every 3 steps = 33.3 fps); between renders the last frame is observed.
+With `sensor_latency_frames=1` a sensor's frame is observed one of its periods after its
+exposure, rendered meanwhile in a second process with `sensor_process=True`.
 
 Observations are what the real system measures (images, probe pose from forward
 kinematics, wrench from joint torques, joint states). Ground truth goes to `info` only.
@@ -73,7 +75,7 @@ class ScanEnv(gym.Env):
         self._streams = tuple(k for k, on in (("us", True), ("camera", self.camera is not None),
                                               ("still", self.still_camera is not None)) if on)
         self._every = {"camera": c.camera_every, "still": c.still_every, "us": c.ultrasound_every}
-        self._snapshots = {k: mujoco.MjData(self.model) for k in self._streams} if c.sensor_latency_frames else {}
+        self._snapshots: dict[str, mujoco.MjData] = {}  # stream: the state its in-process delayed frame renders
         self._pending: dict = {}  # stream: its exposed frame (in-process) or None (in the sensor process)
         self._server = None
         self.ultrasound = UltrasoundProbe(self.model, UltrasoundConfig(fps=c.control_hz / c.ultrasound_every))
@@ -242,17 +244,17 @@ class ScanEnv(gym.Env):
             if force:
                 if stream in self._pending:
                     self._take(stream)  # a frame of the last episode: dropped
-                self._apply_one(stream, self._render_now(stream))
+                self._apply(stream, self._render_now(stream))
                 if c.sensor_latency_frames:
                     self._expose(stream)
                 continue
             if self._steps % self._every[stream]:
                 continue
             if c.sensor_latency_frames == 0:
-                self._apply_one(stream, self._render_now(stream))
+                self._apply(stream, self._render_now(stream))
                 continue
             if stream in self._pending:
-                self._apply_one(stream, self._take(stream))
+                self._apply(stream, self._take(stream))
             self._expose(stream)
 
     def _seed(self, stream: str) -> int:
@@ -263,26 +265,31 @@ class ScanEnv(gym.Env):
         return self._server is not None and stream != "still"
 
     def _render_now(self, stream: str):
+        if self.config.sensor_latency_frames == 0:
+            return self._render(stream, self.data, self.np_random)
         if self._remote(stream):
             self._server.submit(stream, self._state(), self._seed(stream))
             return self._server.collect(stream)
-        if self.config.sensor_latency_frames:  # a frame's own generator, as the sensor process uses
-            return self._render(stream, self.data, np.random.default_rng(self._seed(stream)))
-        return self._render(stream, self.data, self.np_random)
+        return self._render_snapshot(stream, self._seed(stream))
 
     def _expose(self, stream: str) -> None:
-        seed = self._seed(stream)
         if self._remote(stream):
-            self._server.submit(stream, self._state(), seed)
+            self._server.submit(stream, self._state(), self._seed(stream))
             self._pending[stream] = None
         else:
-            # the positions of this instant, as the sensor process computes them (mj_step
-            # leaves data's kinematics at the start of its step)
-            snap = self._snapshots[stream]
-            mujoco.mj_copyData(snap, self.model, self.data)
-            mujoco.mj_kinematics(self.model, snap)
-            mujoco.mj_camlight(self.model, snap)
-            self._pending[stream] = self._render(stream, snap, np.random.default_rng(seed))
+            self._pending[stream] = self._render_snapshot(stream, self._seed(stream))
+
+    def _render_snapshot(self, stream: str, seed: int):
+        """In-process delayed frame: the positions of this instant, computed from the state as
+        the sensor process does (mj_step leaves data's kinematics at the start of its step),
+        and the frame's own noise generator."""
+        snap = self._snapshots.get(stream)
+        if snap is None:
+            snap = self._snapshots[stream] = mujoco.MjData(self.model)
+        mujoco.mj_copyData(snap, self.model, self.data)
+        mujoco.mj_kinematics(self.model, snap)
+        mujoco.mj_camlight(self.model, snap)
+        return self._render(stream, snap, np.random.default_rng(seed))
 
     def _take(self, stream: str):
         frame = self._pending.pop(stream)
@@ -299,29 +306,25 @@ class ScanEnv(gym.Env):
         d = self.data
         return (float(d.time), d.qpos.copy(), d.mocap_pos.copy(), d.mocap_quat.copy())
 
-    def _apply_one(self, stream: str, frame) -> None:
-        self._apply((frame if stream == "camera" else None, frame if stream == "still" else None,
-                     frame if stream == "us" else None))
-
-    def _apply(self, frames: tuple) -> None:
-        frame, still, bframe = frames
-        if frame is not None:
+    def _apply(self, stream: str, frame) -> None:
+        """Make `frame` the stream's current frame (what the observation and info show)."""
+        if stream == "still":
+            self._still = frame
+        elif stream == "camera":
             self._frame = frame
             if self.config.ground_truth_masks:
                 from russ_sim.sensors.camera import SEG_CLASSES
 
                 seg = frame.segmentation
                 self._masks = (seg == SEG_CLASSES["arm"], seg == SEG_CLASSES["robot"])
-        if still is not None:
-            self._still = still
-        if bframe is not None:
-            self._bframe = bframe
-            m = bframe.vessel_mask
+        else:
+            self._bframe = frame
+            m = frame.vessel_mask
             cols = np.nonzero(m.any(axis=0))[0]
             rows = np.nonzero(m.any(axis=1))[0]
             self._vessel_in_view = bool(
                 cols.size and cols[0] > 2 and cols[-1] < m.shape[1] - 3 and rows[-1] < m.shape[0] - 3
-                and bframe.coupled[cols].all())
+                and frame.coupled[cols].all())
 
     def _observation(self) -> dict:
         c = self.config
