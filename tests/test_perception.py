@@ -265,6 +265,31 @@ def test_bf16_and_fp32_inference_give_the_same_masks():
     renderer.close()
 
 
+def test_frozen_bf16_graph_gives_the_eager_logits_bit_for_bit():
+    """FrozenNet (the bf16 path's traced graph with oneDNN's inference passes) against the
+    eager net it was made from, on fresh renders; one graph per input shape, bounded."""
+    from russ_sim.perception.precision import FrozenNet
+    from russ_sim.perception.segmenter import run_net, to_network_input
+    from russ_sim.training.arm_scenes import ArmSceneConfig, ArmSceneRenderer
+
+    seg = load_arm_segmenter("arm", precision="bf16")
+    frozen = FrozenNet(seg.model, torch.bfloat16, max_shapes=1)
+    renderer = ArmSceneRenderer(ArmSceneConfig(variant="arm"))
+    rng = np.random.default_rng(7004)
+    with torch.inference_mode():
+        for _ in range(3):
+            x = to_network_input(renderer.sample(rng).rgb, seg.input_size)[None]
+            a, b = run_net(seg.model, x, torch.bfloat16), run_net(frozen, x, torch.bfloat16)
+            assert torch.equal(a, b)
+        assert len(frozen._graphs) == 1
+        small = np.zeros((1, 96, 128, 3), np.uint8)  # a second shape: past max_shapes, eager
+        assert torch.equal(run_net(frozen, small, torch.bfloat16), run_net(seg.model, small, torch.bfloat16))
+        assert len(frozen._graphs) == 1
+    renderer.close()
+    fp32 = load_arm_segmenter("arm", precision="fp32")
+    assert not fp32._net.frozen  # fp32 runs eager (the passes are slower there)
+
+
 def test_missing_corrupt_and_mismatched_checkpoints_fail_clearly(tmp_path):
     with pytest.raises(CheckpointError, match="missing.*train-seg"):
         load_arm_segmenter(weights=tmp_path / "nope.pt")

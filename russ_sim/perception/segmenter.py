@@ -27,7 +27,7 @@ import numpy as np
 import torch
 
 from russ_sim.perception.checkpoint import WEIGHTS_DIR, CheckpointError, load_state, read_checkpoint
-from russ_sim.perception.precision import inference_dtype
+from russ_sim.perception.precision import FrozenNet, inference_dtype
 from russ_sim.perception.unet_vgg16 import UNetVGG16, fuse_for_inference
 
 VARIANTS = ("arm", "forearm")
@@ -64,8 +64,9 @@ def input_tensor(images: np.ndarray) -> torch.Tensor:
     return x.mul_(1.0 / 255.0).sub_(0.5)
 
 
-def run_net(net: torch.nn.Module, images: np.ndarray, dtype: torch.dtype) -> torch.Tensor:
-    """Logits (N, C, h, w) float32 of `net` (held in `dtype`, channels-last) for (N, h, w, 3) uint8."""
+def run_net(net: Callable[[torch.Tensor], torch.Tensor], images: np.ndarray, dtype: torch.dtype) -> torch.Tensor:
+    """Logits (N, C, h, w) float32 of `net` (a module or a FrozenNet, held in `dtype`,
+    channels-last) for (N, h, w, 3) uint8."""
     return net(input_tensor(images).to(dtype).contiguous(memory_format=torch.channels_last)).float()
 
 
@@ -194,13 +195,14 @@ class LearnedSegmenter:
         sd = blob["state_dict"]
         load_state(model, {**blob, "state_dict": {k: v for k, v in sd.items() if not k.startswith("locator.")}}, path)
         self.model = fuse_for_inference(model).to(self.dtype)
+        self._net = FrozenNet(self.model, self.dtype)  # bf16: a frozen graph, the same logits (precision.py)
         self.zoom: ZoomPipeline | None = None
         if locator is not None:
             load_state(locator, {**blob, "state_dict": {k[8:]: v for k, v in sd.items() if k.startswith("locator.")}},
                        path)
             try:
-                self.zoom = ZoomPipeline(self.model, fuse_for_inference(locator).to(self.dtype), self.input_size, zoom,
-                                         self.dtype)
+                self.zoom = ZoomPipeline(self._net, FrozenNet(fuse_for_inference(locator).to(self.dtype), self.dtype),
+                                         self.input_size, zoom, self.dtype)
             except (KeyError, TypeError, ValueError) as exc:
                 raise CheckpointError(f"checkpoint {path} has an unusable zoom config {zoom}: {exc}") from None
         self.variant = str(cfg.get("variant", "arm"))
@@ -214,7 +216,7 @@ class LearnedSegmenter:
         rgb = check_rgb(rgb)
         if self.zoom is not None:
             return self.zoom.logits(rgb, classes)
-        out = run_net(self.model, to_network_input(rgb, self.input_size)[None], self.dtype)
+        out = run_net(self._net, to_network_input(rgb, self.input_size)[None], self.dtype)
         out = out[:, classes].contiguous()  # plain layout: 8x faster to resize than channels-last
         if out.shape[-2:] != rgb.shape[:2]:
             out = torch.nn.functional.interpolate(out, size=rgb.shape[:2], mode="bilinear", align_corners=False)
