@@ -245,6 +245,23 @@ def test_k_cycle_step_is_the_energy_optimal_combination():
     assert abs(np.sum(res * d)) < 1e-10 * scale * np.linalg.norm(d)
 
 
+@pytest.mark.parametrize("W, pre", [(40, False), (40, True), (33, False)])
+def test_compiled_k_cycle_is_the_recursive_one_bit_for_bit(W, pre):
+    # k12_cycle (the fast path's K-cycle on levels 1 and 2 in one compiled call) against
+    # the Python recursion over the levels it replaces, on a float32 hierarchy as in use.
+    from russ_sim.sensors import _confidence_mg as mg
+
+    C, S, E, SE, NE, _ = _random_stencil(50, W, seed=11)
+    h = mg.Hierarchy(C, S, E, SE, NE, workspace=mg.Workspace(*C.shape, np.float32))
+    assert len(h.levels) >= 4
+    b = np.random.default_rng(4).normal(size=C.shape)
+    compiled, recursive = np.empty_like(b), np.empty_like(b)
+    h.k_cycle_into(b, compiled, (1, 2), pre)
+    h._cycle(0, b, recursive, (1, 2), pre)
+    assert np.array_equal(compiled, recursive)
+    assert np.abs(compiled).max() > 0
+
+
 def test_k_cycle_preconditioned_cg_reaches_the_exact_solution():
     from russ_sim.sensors.confidence import _solve_exact, _solve_fast
 

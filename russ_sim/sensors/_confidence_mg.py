@@ -867,6 +867,32 @@ def _k_finish(C, S, E, SE, NE, c, v, d, w, rt, rho1, a1, x):
 
 
 @njit(cache=True)
+def _k_level1(Cs, Ss, Es, SEs, NEs, cps, invs, fs, pws, pes, bs, xs, c2, v2, d2, w2, rt2, b, x, y0, y1, pre):
+    """The cycle from level 1 with two flexible CG steps on level 2 (b, x: level-1 vectors)."""
+    _down(Cs[1], Ss[1], Es[1], SEs[1], NEs[1], cps[1], invs[1], fs[1], pws[1], pes[1], b, x, bs[2], y0, y1, pre)
+    _v_cycle(Cs, Ss, Es, SEs, NEs, cps, invs, fs, pws, pes, bs, xs, 2, bs[2], c2, y0, y1, pre)
+    rho1, a1 = _k_combine(Cs[2], Ss[2], Es[2], SEs[2], NEs[2], bs[2], c2, v2, rt2)
+    _v_cycle(Cs, Ss, Es, SEs, NEs, cps, invs, fs, pws, pes, bs, xs, 2, rt2, d2, y0, y1, pre)
+    _k_finish(Cs[2], Ss[2], Es[2], SEs[2], NEs[2], c2, v2, d2, w2, rt2, rho1, a1, xs[2])
+    _up(Cs[1], Ss[1], Es[1], SEs[1], NEs[1], cps[1], invs[1], fs[1], pws[1], pes[1], b, x, xs[2], y0, y1, pre)
+
+
+@njit(cache=True)
+def k12_cycle(Cs, Ss, Es, SEs, NEs, cps, invs, fs, pws, pes, bs, xs, c1, v1, d1, w1, rt1, c2, v2, d2, w2, rt2,
+              b0, x0, y0, y1, pre):
+    """Hierarchy.k_cycle_into with K_LEVELS = (1, 2) in one compiled call, the same
+    operations in the same order (the Python recursion and its list lookups cost ~0.5 ms
+    a cycle, measured). c1 … rt1, c2 … rt2: the K-cycle's vectors on levels 1 and 2;
+    needs at least four levels."""
+    _down(Cs[0], Ss[0], Es[0], SEs[0], NEs[0], cps[0], invs[0], fs[0], pws[0], pes[0], b0, x0, bs[1], y0, y1, pre)
+    _k_level1(Cs, Ss, Es, SEs, NEs, cps, invs, fs, pws, pes, bs, xs, c2, v2, d2, w2, rt2, bs[1], c1, y0, y1, pre)
+    rho1, a1 = _k_combine(Cs[1], Ss[1], Es[1], SEs[1], NEs[1], bs[1], c1, v1, rt1)
+    _k_level1(Cs, Ss, Es, SEs, NEs, cps, invs, fs, pws, pes, bs, xs, c2, v2, d2, w2, rt2, rt1, d1, y0, y1, pre)
+    _k_finish(Cs[1], Ss[1], Es[1], SEs[1], NEs[1], c1, v1, d1, w1, rt1, rho1, a1, xs[1])
+    _up(Cs[0], Ss[0], Es[0], SEs[0], NEs[0], cps[0], invs[0], fs[0], pws[0], pes[0], b0, x0, xs[1], y0, y1, pre)
+
+
+@njit(cache=True)
 def _dots(z, u, v):
     """(z·u, z·v) in one pass."""
     a = 0.0
@@ -1245,7 +1271,13 @@ class Hierarchy:
         instead (symmetric smoothing; slower to the map's accuracy but with a better
         asymptotic rate, for tight tolerances)."""
         nl = len(self.levels)
-        self._cycle(0, b, x, tuple(k for k in k_levels if 1 <= k <= nl - 2), pre)
+        k_levels = tuple(k for k in k_levels if 1 <= k <= nl - 2)
+        if k_levels == (1, 2) and nl >= 4:  # the fast path's cycle, compiled whole
+            L, ws = self.ws.lists, self.ws
+            k12_cycle(L["C"], L["S"], L["E"], L["SE"], L["NE"], L["cp"], L["inv"], L["f"], L["pw"], L["pe"],
+                      L["b"], L["x"], *ws.kscratch(1), *ws.kscratch(2), b, x, ws.y0, ws.y1, pre)
+            return
+        self._cycle(0, b, x, k_levels, pre)
 
     def _cycle(self, k, b, x, k_levels, pre):
         L, ws = self.ws.lists, self.ws
