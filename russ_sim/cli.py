@@ -255,8 +255,10 @@ def cmd_bench(args: argparse.Namespace) -> int:
         print(f"  {k:<{width}}  {v:9.2f} {unit}")
     if rep["episode"] is not None:
         e = rep["episode"]
+        i = rep["episode_inline"]
         print(f"  {'episode_real_time_factor':<{width}}  {e['real_time_factor']:9.2f} x  ({e['task']}, first "
-              f"{e['sim_s']:.0f} sim s, {e['threads']} thread(s) as the main job)")
+              f"{e['sim_s']:.0f} sim s as the main job: sensors in a second process, 1 thread each; inline "
+              f"rendering on {i['threads']} thread(s) in the same run {i['real_time_factor']:.2f} x)")
     b = rep["scan_budget"]
     print(f"  CPU s per simulated s while scanning ({b['task']}: camera {b['rates_hz']['camera']:.0f} Hz, "
           f"B-mode {b['rates_hz']['ultrasound']:.0f} Hz, control {b['rates_hz']['control']:.0f} Hz):")

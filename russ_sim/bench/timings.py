@@ -119,18 +119,24 @@ def component_timings(repeats: int = 10) -> dict:
 
 
 def episode_real_time_factor(task: str = "motion_aware_scan", sim_s: float = 20.0, seed: int = 0,
-                             threads: int | None = None) -> dict:
+                             threads: int | None = None, sensors: str = "process") -> dict:
     """The first `sim_s` of the main job's episode (hand–eye, registration, approach and
-    scanning at the task's sensor rates): simulated seconds per wall second of the loop,
-    on `threads` cores (default: all, as the main job runs)."""
+    scanning at the task's sensor rates): simulated seconds per wall second of the loop.
+    sensors: "process" (the main job's default: frames one period late, rendered in a
+    second process, one thread per library in each) or "inline" (rendered in this
+    process on `threads` cores, default all)."""
     from russ_sim.bench.episode import run_episode
     from russ_sim.config import load_task
     from russ_sim.threads import cpu_count
 
-    threads = cpu_count() if threads is None else threads
-    s = run_episode(seed=seed, config=load_task(task), progress=False, record=False, max_sim_s=sim_s,
+    if sensors not in ("process", "inline"):
+        raise ValueError(f"sensors must be 'process' or 'inline', got {sensors!r}")
+    overrides = dict(sensor_latency_frames=1, sensor_process=True) if sensors == "process" else {}
+    threads = (1 if sensors == "process" else cpu_count()) if threads is None else threads
+    s = run_episode(seed=seed, config=load_task(task, **overrides), progress=False, record=False, max_sim_s=sim_s,
                     threads=threads).summary
-    return {"task": task, "sim_s": s["sim_time_s"], "real_time_factor": s["real_time_factor"], "threads": threads}
+    return {"task": task, "sim_s": s["sim_time_s"], "real_time_factor": s["real_time_factor"], "threads": threads,
+            "sensors": sensors}
 
 
 def rate_budget(timings: dict, task: str = "motion_aware_scan") -> dict:
@@ -176,7 +182,9 @@ def write_bench(path: Path, repeats: int = 10, episode_s: float = 20.0) -> dict:
     t = component_timings(repeats)
     report = {
         "timings_ms_median": t,
+        # the main job's way, and inline rendering as the baseline of the same run
         "episode": episode_real_time_factor(sim_s=episode_s) if episode_s > 0 else None,
+        "episode_inline": episode_real_time_factor(sim_s=episode_s, sensors="inline") if episode_s > 0 else None,
         "scan_budget": rate_budget(t),
         "settings": {"repeats": repeats, "torch_threads": 1, "numba_threads": 1, "camera": "512x384", "bmode": "375x550",
                      "inference": str(inference_dtype()).removeprefix("torch."),
