@@ -263,7 +263,7 @@ def _pcg(ws: mg.Workspace, tol: float, x0: np.ndarray | None, k_levels: tuple | 
         rz = rz_new
 
 
-@njit(cache=True)
+@njit(cache=True, fastmath={"reassoc"})  # a reduction: reassoc lets it vectorise
 def _dot(a, b):
     s = 0.0
     for i in range(a.shape[0]):
@@ -272,7 +272,7 @@ def _dot(a, b):
     return s
 
 
-@njit(cache=True)
+@njit(cache=True, fastmath={"reassoc"})  # a reduction: reassoc lets it vectorise
 def _cg_update(step, p, Ap, x, r):
     """x += step·p, r −= step·Ap; returns r·r (one pass)."""
     s = 0.0
