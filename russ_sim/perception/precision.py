@@ -6,9 +6,10 @@ convolutions on them: the UNet-VGG16 arm net takes 7.4 ms per frame in bf16 agai
 the two on a twin frame). Without the tiles bf16 is emulated and no faster, so "auto"
 keeps fp32 there. Accuracy in bf16 is measured, not assumed: see MODEL_CARD.md.
 
-`FrozenNet` runs a bf16 net as a traced graph frozen with oneDNN's inference passes
-(torch.jit.optimize_for_inference: weights prepacked once, convolutions fused with their
-ReLU): the arm segmenter's masks take 8.7 ms instead of 9.7 ms per frame, with logits
+`FrozenNet` runs a bf16 net as a traced graph, frozen and optimised for inference
+(torch.jit.optimize_for_inference: weights folded in as constants, no module dispatch per
+layer; the profile still shows each convolution and ReLU as its own op): the arm
+segmenter's masks take 8.7 ms instead of 9.7 ms per frame, with logits
 identical to the eager net's bit for bit (measured on twin frames; tests/test_perception.py).
 In fp32 the same passes are slower here (31 ms against 22 ms), so fp32 nets run eager.
 """
