@@ -194,7 +194,8 @@ class MotionAwarePolicy:
         self._depths: list[np.ndarray] = []  # depth frames of this phase, for the registration cloud
         self._roll_history: list[tuple[float, np.ndarray]] = []  # (time, roll before) of each correction
         self._now = 0.0
-        self._poses: deque = deque(maxlen=8)  # the last observations' probe poses
+        # the probe poses of the last observations, back to a delayed B-mode's exposure
+        self._poses: deque = deque(maxlen=self.config.sensor_latency_frames * self.config.ultrasound_every + 1)
         self._reset_triggers()
 
     def log(self, t: float, kind: str, **detail) -> None:
@@ -494,7 +495,7 @@ class MotionAwarePolicy:
         self._target = (p, R, c.scan_force_n)
         if self._new_us_frame(t):
             lag = c.sensor_latency_frames * c.ultrasound_every  # steps since the frame's exposure
-            p_us, R_us = self._poses[max(0, len(self._poses) - 1 - lag)]
+            p_us, R_us = self._poses[0]  # lag steps back (or the first pose, before the deque fills)
             self._record_frame(obs, t - lag * self.dt, p_us, R_us)
             if c.confidence_correction and t - self._last_conf_t >= c.confidence_every_s:
                 self._last_conf_t = t
