@@ -119,18 +119,19 @@ def test_galerkin_coarse_operator_is_pt_a_p(W):
     assert np.allclose((pw + pe)[1:m - 1:2], 1.0)
 
 
-def test_strip_relaxation_solves_its_two_columns_exactly():
+@pytest.mark.parametrize("c", [0, 2, 4])  # strips 0 and 2 are factored top-down (LU), strip 1 bottom-up (UL)
+def test_strip_relaxation_solves_its_two_columns_exactly(c):
     from russ_sim.sensors import _confidence_mg as mg
 
     C, S, E, SE, NE, b = _random_stencil(12, 7, seed=3)
     x = np.random.default_rng(1).normal(size=b.shape)
     f = mg.strip_factor(C, S, E, SE, NE)
     y0, y1 = np.empty(C.shape[1]), np.empty(C.shape[1])
-    mg._relax_strip(C, S, E, SE, NE, f, b, x, 2, y0, y1)
+    mg._relax_strip(C, S, E, SE, NE, f, b, x, c, y0, y1)
     Ax = np.empty_like(b)
     mg.apply_operator(C, S, E, SE, NE, x, Ax)
-    assert np.abs((b - Ax)[2:4]).max() < 1e-12
-    assert np.abs((b - Ax)[0]).max() > 1e-3  # untouched columns keep their residual
+    assert np.abs((b - Ax)[c:c + 2]).max() < 1e-12
+    assert np.abs((b - Ax)[6]).max() > 1e-3  # untouched columns keep their residual
 
 
 def test_v_cycle_is_a_symmetric_positive_preconditioner():
@@ -297,13 +298,16 @@ def test_restriction_after_a_sweep_equals_the_restricted_residual(W):
     assert np.allclose(cheap, full, rtol=0, atol=1e-12 * np.abs(full).max())
 
 
-@pytest.mark.parametrize("backward, seed", [(True, 11), (False, 12)])
-@pytest.mark.parametrize("W, add", [(10, True), (11, True), (10, False), (11, False)])
-def test_sweep_with_just_in_time_prolongation(W, add, backward, seed):
-    # relax_strips_corrected (backward) / relax_strips_corrected_forward must equal the plain
-    # sequence: x (+)= P xc, then the sweep in that direction.
+@pytest.mark.parametrize("kind, seed", [("backward", 11), ("forward", 12), ("wave", 13)])
+@pytest.mark.parametrize("W, add", [(10, True), (11, True), (10, False), (11, False), (1, False), (2, True),
+                                    (3, False), (5, True)])
+def test_sweep_with_just_in_time_prolongation(W, add, kind, seed):
+    # relax_strips_corrected (backward), relax_strips_corrected_forward and relax_strips_wave
+    # (forward, substitutions overlapped with eliminations) must equal the plain sequence:
+    # x (+)= P xc, then the sweep in that direction.
     from russ_sim.sensors import _confidence_mg as mg
 
+    backward = kind == "backward"
     C, S, E, SE, NE, _ = _random_stencil(15, W, seed=seed)
     rng = np.random.default_rng(seed - 5)
     b = rng.normal(size=C.shape)
@@ -312,16 +316,21 @@ def test_sweep_with_just_in_time_prolongation(W, add, backward, seed):
     cp, inv, f, pw, pe = L["cp"][0], L["inv"][0], L["f"][0], L["pw"][0], L["pe"][0]
     xc = rng.normal(size=((W + 1) // 2, C.shape[1]))
     x0 = rng.normal(size=C.shape) if add else np.zeros(C.shape)
-    y0, y1 = np.empty(C.shape[1]), np.empty(C.shape[1])
+    y0, y1 = np.empty(2 * C.shape[1]), np.empty(2 * C.shape[1])  # the wave sweep holds two strips
     ref = x0.copy()
     mg._prolong_add(xc, pw, pe, ref)
     mg.relax_strips(C, S, E, SE, NE, cp, inv, f, b, ref, backward, y0, y1)
     x = x0.copy() if add else np.full(C.shape, np.nan)  # without add, x need not be set
     if backward:
         mg.relax_strips_corrected(C, S, E, SE, NE, cp, inv, f, b, x, xc, pw, pe, add, y0, y1)
-    else:
+    elif kind == "forward":
         mg.relax_strips_corrected_forward(C, S, E, SE, NE, cp, inv, f, b, x, xc, add, y0, y1)
+    else:
+        mg.relax_strips_wave(C, S, E, SE, NE, cp, inv, f, b, x, xc, add, y0, y1)
     assert np.allclose(x, ref, rtol=1e-12, atol=1e-12)
+    if kind == "wave":
+        with pytest.raises(ValueError, match="2n"):
+            mg.relax_strips_wave(C, S, E, SE, NE, cp, inv, f, b, x, xc, add, y0[:C.shape[1]], y1)
 
 
 def _cluster_stencil(H=40, W=31, seed=0):

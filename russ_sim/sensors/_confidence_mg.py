@@ -24,7 +24,7 @@ below (Dendy's black-box idea, coarsened in x only) is O(N) in setup and cycle.
     7, 8, 10, 13; the V-cycle 14), which the inner steps recover. Its cycles are V(0,1):
     no pre-smoothing, one FORWARD strip sweep after the correction (fewer iterations than
     the backward one, and in forward order the only corrected values a strip reads are at
-    coarse points, so no interpolation pass: relax_strips_corrected_forward). Flexible CG
+    coarse points, so no interpolation pass: relax_strips_wave). Flexible CG
     outside, as this cycle is neither symmetric nor linear. Below a tolerance of 1e-6 the
     fast path uses symmetric V(1,1) cycles instead (better asymptotic rate);
   * cluster corrections after each cycle (cluster_setup, cluster_correct): the error
@@ -233,72 +233,109 @@ STRIP_RECORD = 11  # coefficients per block row of strip_factor_into
 @njit(cache=True, error_model="numpy")  # no zero-division checks in the loop
 def strip_factor_into(C, S, E, SE, NE, f):
     """Block-Thomas factors of the two-column strips (c, c+1), c = 0, 2, 4, …, as
-    f[c // 2, 0:11, r] (per strip, eleven rows of coefficients).
+    f[c // 2, 0:11, r] (per strip, eleven rows of coefficients). Even strips are
+    eliminated top to bottom (LU), odd strips bottom to top (UL): in a forward sweep the
+    back substitution of one strip then runs in the same direction as the elimination of
+    the next, which reads its results, so the two recurrences overlap (relax_strips_wave).
 
-    Unknowns per row u_r = (x[c, r], x[c+1, r]); D_r = [[C_c, −E], [−E, C_c+1]],
-    L_r (to u_{r−1}) = [[−S_c, −NE_c], [−SE_c, −S_c+1]] (at r−1 / r), U_r = L_{r+1}ᵀ.
-    Stores Dp_r⁻¹ (symmetric: a00, a01, a11), M_r = −Dp_r⁻¹ L_r (m00 … m11) and
-    G_r = Dp_r⁻¹ U_r (g00 … g11); with M_r stored, the solve's forward recurrence
-    y_r = Dp_r⁻¹ s_r + M_r y_{r−1} is two multiply-adds deep per row instead of four.
-    Two strips per pass: each strip's recurrence (a division per row) is latency-bound,
-    and two independent ones interleave (measured: 0.85–0.95× the time of one at a time,
-    which the eleven-row layout that the solve wants costs back against the previous
-    seven-entry records)."""
+    Unknowns per row u_r = (x[c, r], x[c+1, r]); D_r = [[C_c, −E], [−E, C_c+1]]; the
+    coupling to the row before in elimination order (r−1 for LU, r+1 for UL) is L_r, to
+    the row after U_r = L_{after}ᵀ. Stores Dp_r⁻¹ (symmetric: a00, a01, a11),
+    M_r = −Dp_r⁻¹ L_r (m00 … m11) and G_r = Dp_r⁻¹ U_r (g00 … g11); with M_r stored, the
+    solve's elimination y_r = Dp_r⁻¹ s_r + M_r y_before is two multiply-adds deep per row
+    instead of four. A pair of strips per pass, written out with separate variables: each
+    recurrence (a division per row) is latency-bound, and the two chains overlap only if
+    no value is selected between them (measured: a select per row between the strips'
+    G, or a helper inlined by numba, made the pass 2.6x slower)."""
     m, n = C.shape
     nb = m // 2
     for j0 in range(0, nb, 2):
-        cnt = min(2, nb - j0)
-        ga00 = ga01 = ga10 = ga11 = 0.0  # G of the previous row, strip j0 and j0 + 1
-        gb00 = gb01 = gb10 = gb11 = 0.0
-        for r in range(n):
-            for q in range(cnt):
-                j = j0 + q
-                c = 2 * j
-                g00 = ga00 if q == 0 else gb00
-                g01 = ga01 if q == 0 else gb01
-                g10 = ga10 if q == 0 else gb10
-                g11 = ga11 if q == 0 else gb11
-                d00 = C[c, r]
-                d01 = -E[c, r]
-                d11 = C[c + 1, r]
-                l00 = l01 = l10 = l11 = 0.0
-                if r > 0:
-                    l00 = -S[c, r - 1]
-                    l01 = -NE[c, r]
-                    l10 = -SE[c, r - 1]
-                    l11 = -S[c + 1, r - 1]
-                    d00 -= l00 * g00 + l01 * g10
-                    d01 -= l00 * g01 + l01 * g11
-                    d11 -= l10 * g01 + l11 * g11
-                inv_det = 1.0 / (d00 * d11 - d01 * d01)
-                a00 = d11 * inv_det
-                a01 = -d01 * inv_det
-                a11 = d00 * inv_det
-                f[j, 0, r] = a00
-                f[j, 1, r] = a01
-                f[j, 2, r] = a11
-                f[j, 3, r] = -(a00 * l00 + a01 * l10)
-                f[j, 4, r] = -(a00 * l01 + a01 * l11)
-                f[j, 5, r] = -(a01 * l00 + a11 * l10)
-                f[j, 6, r] = -(a01 * l01 + a11 * l11)
-                g00 = g01 = g10 = g11 = 0.0
-                if r < n - 1:
-                    u00 = -S[c, r]
-                    u01 = -SE[c, r]
-                    u10 = -NE[c, r + 1]
-                    u11 = -S[c + 1, r]
-                    g00 = a00 * u00 + a01 * u10
-                    g01 = a00 * u01 + a01 * u11
-                    g10 = a01 * u00 + a11 * u10
-                    g11 = a01 * u01 + a11 * u11
-                f[j, 7, r] = g00
-                f[j, 8, r] = g01
-                f[j, 9, r] = g10
-                f[j, 10, r] = g11
-                if q == 0:
-                    ga00, ga01, ga10, ga11 = g00, g01, g10, g11
-                else:
-                    gb00, gb01, gb10, gb11 = g00, g01, g10, g11
+        ja = j0  # LU
+        jb = j0 + 1  # UL (if it exists)
+        two = jb < nb
+        ga00 = ga01 = ga10 = ga11 = 0.0  # G of the row before, strip ja …
+        gb00 = gb01 = gb10 = gb11 = 0.0  # … and strip jb
+        for t in range(n):
+            ra = t
+            ca = 2 * ja
+            d00 = C[ca, ra]
+            d01 = -E[ca, ra]
+            d11 = C[ca + 1, ra]
+            l00 = l01 = l10 = l11 = 0.0
+            if t > 0:
+                l00 = -S[ca, ra - 1]
+                l01 = -NE[ca, ra]
+                l10 = -SE[ca, ra - 1]
+                l11 = -S[ca + 1, ra - 1]
+                d00 -= l00 * ga00 + l01 * ga10
+                d01 -= l00 * ga01 + l01 * ga11
+                d11 -= l10 * ga01 + l11 * ga11
+            inv_det = 1.0 / (d00 * d11 - d01 * d01)
+            a00 = d11 * inv_det
+            a01 = -d01 * inv_det
+            a11 = d00 * inv_det
+            f[ja, 0, ra] = a00
+            f[ja, 1, ra] = a01
+            f[ja, 2, ra] = a11
+            f[ja, 3, ra] = -(a00 * l00 + a01 * l10)
+            f[ja, 4, ra] = -(a00 * l01 + a01 * l11)
+            f[ja, 5, ra] = -(a01 * l00 + a11 * l10)
+            f[ja, 6, ra] = -(a01 * l01 + a11 * l11)
+            ga00 = ga01 = ga10 = ga11 = 0.0
+            if t < n - 1:
+                u00 = -S[ca, ra]
+                u01 = -SE[ca, ra]
+                u10 = -NE[ca, ra + 1]
+                u11 = -S[ca + 1, ra]
+                ga00 = a00 * u00 + a01 * u10
+                ga01 = a00 * u01 + a01 * u11
+                ga10 = a01 * u00 + a11 * u10
+                ga11 = a01 * u01 + a11 * u11
+            f[ja, 7, ra] = ga00
+            f[ja, 8, ra] = ga01
+            f[ja, 9, ra] = ga10
+            f[ja, 10, ra] = ga11
+            if not two:
+                continue
+            rb = n - 1 - t
+            cb = 2 * jb
+            d00 = C[cb, rb]
+            d01 = -E[cb, rb]
+            d11 = C[cb + 1, rb]
+            l00 = l01 = l10 = l11 = 0.0
+            if t > 0:
+                l00 = -S[cb, rb]
+                l01 = -SE[cb, rb]
+                l10 = -NE[cb, rb + 1]
+                l11 = -S[cb + 1, rb]
+                d00 -= l00 * gb00 + l01 * gb10
+                d01 -= l00 * gb01 + l01 * gb11
+                d11 -= l10 * gb01 + l11 * gb11
+            inv_det = 1.0 / (d00 * d11 - d01 * d01)
+            a00 = d11 * inv_det
+            a01 = -d01 * inv_det
+            a11 = d00 * inv_det
+            f[jb, 0, rb] = a00
+            f[jb, 1, rb] = a01
+            f[jb, 2, rb] = a11
+            f[jb, 3, rb] = -(a00 * l00 + a01 * l10)
+            f[jb, 4, rb] = -(a00 * l01 + a01 * l11)
+            f[jb, 5, rb] = -(a01 * l00 + a11 * l10)
+            f[jb, 6, rb] = -(a01 * l01 + a11 * l11)
+            gb00 = gb01 = gb10 = gb11 = 0.0
+            if t < n - 1:
+                u00 = -S[cb, rb - 1]
+                u01 = -NE[cb, rb]
+                u10 = -SE[cb, rb - 1]
+                u11 = -S[cb + 1, rb - 1]
+                gb00 = a00 * u00 + a01 * u10
+                gb01 = a00 * u01 + a01 * u11
+                gb10 = a01 * u00 + a11 * u10
+                gb11 = a01 * u01 + a11 * u11
+            f[jb, 7, rb] = gb00
+            f[jb, 8, rb] = gb01
+            f[jb, 9, rb] = gb10
+            f[jb, 10, rb] = gb11
 
 
 def strip_factor(C, S, E, SE, NE):
@@ -310,7 +347,8 @@ def strip_factor(C, S, E, SE, NE):
 @njit(cache=True, fastmath={"contract"})  # fused multiply-adds
 def _relax_strip(C, S, E, SE, NE, f, b, x, c, y0, y1, fresh=False):
     """Exact joint solve of columns c and c+1 (c even) with columns c−1 and c+2 held
-    (fresh: column c+2 is taken as 0 and not read).
+    (fresh: column c+2 is taken as 0 and not read); strip c // 2 even: eliminated
+    downwards, odd: upwards, as factored (strip_factor_into).
 
     In three passes: s = b + the held neighbours' couplings and t = Dp⁻¹ s for all rows
     (independent rows: vectorised), then the forward recurrence y_r = t_r + M_r y_{r−1}
@@ -359,30 +397,50 @@ def _relax_strip(C, S, E, SE, NE, f, b, x, c, y0, y1, fresh=False):
     m01 = fj[4]
     m10 = fj[5]
     m11 = fj[6]
-    p0 = y0[0]  # M_0 = 0
-    p1 = y1[0]
-    for r in range(1, n):
-        q0 = y0[r] + m00[r] * p0 + m01[r] * p1
-        q1 = y1[r] + m10[r] * p0 + m11[r] * p1
-        y0[r] = q0
-        y1[r] = q1
-        p0 = q0
-        p1 = q1
     g00 = fj[7]
     g01 = fj[8]
     g10 = fj[9]
     g11 = fj[10]
     x0 = x[c]
     x1 = x[c + 1]
-    x0[n - 1] = p0
-    x1[n - 1] = p1
-    for r in range(n - 2, -1, -1):
-        q0 = y0[r] - g00[r] * p0 - g01[r] * p1
-        q1 = y1[r] - g10[r] * p0 - g11[r] * p1
-        x0[r] = q0
-        x1[r] = q1
-        p0 = q0
-        p1 = q1
+    if j % 2 == 0:  # LU: eliminate downwards, substitute upwards
+        p0 = y0[0]  # M_0 = 0
+        p1 = y1[0]
+        for r in range(1, n):
+            q0 = y0[r] + m00[r] * p0 + m01[r] * p1
+            q1 = y1[r] + m10[r] * p0 + m11[r] * p1
+            y0[r] = q0
+            y1[r] = q1
+            p0 = q0
+            p1 = q1
+        x0[n - 1] = p0
+        x1[n - 1] = p1
+        for r in range(n - 2, -1, -1):
+            q0 = y0[r] - g00[r] * p0 - g01[r] * p1
+            q1 = y1[r] - g10[r] * p0 - g11[r] * p1
+            x0[r] = q0
+            x1[r] = q1
+            p0 = q0
+            p1 = q1
+    else:  # UL: the mirror image
+        p0 = y0[n - 1]
+        p1 = y1[n - 1]
+        for r in range(n - 2, -1, -1):
+            q0 = y0[r] + m00[r] * p0 + m01[r] * p1
+            q1 = y1[r] + m10[r] * p0 + m11[r] * p1
+            y0[r] = q0
+            y1[r] = q1
+            p0 = q0
+            p1 = q1
+        x0[0] = p0
+        x1[0] = p1
+        for r in range(1, n):
+            q0 = y0[r] - g00[r] * p0 - g01[r] * p1
+            q1 = y1[r] - g10[r] * p0 - g11[r] * p1
+            x0[r] = q0
+            x1[r] = q1
+            p0 = q0
+            p1 = q1
 
 
 @njit(cache=True)
@@ -474,6 +532,208 @@ def relax_strips_corrected_forward(C, S, E, SE, NE, cp, inv, f, b, x, xc, add, y
             _relax_strip(C, S, E, SE, NE, f, b, x, c, y0, y1)
         else:
             _relax_column(C, S, E, SE, NE, cp, inv, b, x, c, y0)
+
+
+@njit(cache=True, fastmath={"contract"})  # fused multiply-adds
+def _strip_rhs(C, S, E, SE, NE, f, b, x, c, t0, t1, right):
+    """t = Dp⁻¹ s for strip (c, c+1), s = b plus the right neighbour's coupling (if
+    right); the left neighbour's is added during the elimination (relax_strips_wave)."""
+    n = C.shape[1]
+    fj = f[c // 2]
+    a00 = fj[0]
+    a01 = fj[1]
+    a11 = fj[2]
+    b0 = b[c]
+    b1 = b[c + 1]
+    if right:
+        xr = x[c + 2]
+        Er = E[c + 1]
+        SEr = SE[c + 1]
+        NEr = NE[c + 1]
+        t1[0] = b1[0] + Er[0] * xr[0]
+        if n > 1:
+            t1[0] += SEr[0] * xr[1]
+            t1[n - 1] = b1[n - 1] + Er[n - 1] * xr[n - 1] + NEr[n - 1] * xr[n - 2]
+        for r in range(1, n - 1):
+            t1[r] = b1[r] + Er[r] * xr[r] + SEr[r] * xr[r + 1] + NEr[r] * xr[r - 1]
+    else:
+        for r in range(n):
+            t1[r] = b1[r]
+    for r in range(n):
+        s0 = b0[r]
+        s1 = t1[r]
+        t0[r] = a00[r] * s0 + a01[r] * s1
+        t1[r] = a01[r] * s0 + a11[r] * s1
+
+
+@njit(cache=True, fastmath={"contract"})
+def _eliminate_first(f, t0, t1, c, n):
+    """Elimination of strip (c, c+1) with no left neighbour (c = 0: LU, downwards)."""
+    fj = f[c // 2]
+    m00 = fj[3]
+    m01 = fj[4]
+    m10 = fj[5]
+    m11 = fj[6]
+    p0 = t0[0]
+    p1 = t1[0]
+    for r in range(1, n):
+        q0 = t0[r] + m00[r] * p0 + m01[r] * p1
+        q1 = t1[r] + m10[r] * p0 + m11[r] * p1
+        t0[r] = q0
+        t1[r] = q1
+        p0 = q0
+        p1 = q1
+
+
+@njit(cache=True, fastmath={"contract"})
+def _substitute_last(f, x, y0, y1, c, n):
+    """Back substitution of strip (c, c+1) alone, after its elimination."""
+    j = c // 2
+    fj = f[j]
+    g00 = fj[7]
+    g01 = fj[8]
+    g10 = fj[9]
+    g11 = fj[10]
+    x0 = x[c]
+    x1 = x[c + 1]
+    if j % 2 == 0:
+        p0 = y0[n - 1]
+        p1 = y1[n - 1]
+        x0[n - 1] = p0
+        x1[n - 1] = p1
+        for r in range(n - 2, -1, -1):
+            p0, p1 = y0[r] - g00[r] * p0 - g01[r] * p1, y1[r] - g10[r] * p0 - g11[r] * p1
+            x0[r] = p0
+            x1[r] = p1
+    else:
+        p0 = y0[0]
+        p1 = y1[0]
+        x0[0] = p0
+        x1[0] = p1
+        for r in range(1, n):
+            p0, p1 = y0[r] - g00[r] * p0 - g01[r] * p1, y1[r] - g10[r] * p0 - g11[r] * p1
+            x0[r] = p0
+            x1[r] = p1
+
+
+@njit(cache=True, fastmath={"contract"})
+def _substitute_and_eliminate(E, SE, NE, f, x, yp0, yp1, yq0, yq1, c, n):
+    """Strip P = (c−2, c−1)'s back substitution overlapped with strip Q = (c, c+1)'s
+    elimination, which reads P's new column c−1 (in registers, as it is formed). P was
+    eliminated in the opposite direction to Q (strip_factor_into), so both recurrences
+    run the same way, two independent chains at once: Q at row r needs P's rows r−1 … r+1,
+    i.e. P one row ahead. yq: Q's Dp⁻¹ s without the left coupling (_strip_rhs)."""
+    fp = f[c // 2 - 1]
+    fq = f[c // 2]
+    g00 = fp[7]
+    g01 = fp[8]
+    g10 = fp[9]
+    g11 = fp[10]
+    a00 = fq[0]
+    a01 = fq[1]
+    m00 = fq[3]
+    m01 = fq[4]
+    m10 = fq[5]
+    m11 = fq[6]
+    xp0 = x[c - 2]
+    xp1 = x[c - 1]
+    El = E[c - 1]
+    SEl = SE[c - 1]
+    NEl = NE[c - 1]
+    if (c // 2) % 2 == 1:  # P is LU (substitutes upwards), Q is UL (eliminates upwards)
+        p0 = yp0[n - 1]
+        p1 = yp1[n - 1]
+        xp0[n - 1] = p0
+        xp1[n - 1] = p1
+        cur = p1  # column c−1 at row r
+        old = 0.0  # … at row r + 1
+        q0 = q1 = 0.0
+        for r in range(n - 1, -1, -1):
+            left = El[r] * cur + old * (NEl[r + 1] if r < n - 1 else 0.0)
+            new = 0.0
+            if r > 0:  # P's row r − 1
+                p0, p1 = yp0[r - 1] - g00[r - 1] * p0 - g01[r - 1] * p1, yp1[r - 1] - g10[r - 1] * p0 - g11[r - 1] * p1
+                xp0[r - 1] = p0
+                xp1[r - 1] = p1
+                new = p1
+                left += SEl[r - 1] * new
+            t0 = yq0[r] + a00[r] * left
+            t1 = yq1[r] + a01[r] * left
+            if r < n - 1:
+                t0 = t0 + m00[r] * q0  # one multiply-add after another: two deep on q
+                t0 = t0 + m01[r] * q1
+                t1 = t1 + m10[r] * q0
+                t1 = t1 + m11[r] * q1
+            yq0[r] = t0
+            yq1[r] = t1
+            q0 = t0
+            q1 = t1
+            old = cur
+            cur = new
+    else:  # P is UL (substitutes downwards), Q is LU (eliminates downwards)
+        p0 = yp0[0]
+        p1 = yp1[0]
+        xp0[0] = p0
+        xp1[0] = p1
+        cur = p1  # column c−1 at row r
+        old = 0.0  # … at row r − 1
+        q0 = q1 = 0.0
+        for r in range(n):
+            left = El[r] * cur + old * (SEl[r - 1] if r > 0 else 0.0)
+            new = 0.0
+            if r < n - 1:  # P's row r + 1
+                p0, p1 = yp0[r + 1] - g00[r + 1] * p0 - g01[r + 1] * p1, yp1[r + 1] - g10[r + 1] * p0 - g11[r + 1] * p1
+                xp0[r + 1] = p0
+                xp1[r + 1] = p1
+                new = p1
+                left += NEl[r + 1] * new
+            t0 = yq0[r] + a00[r] * left
+            t1 = yq1[r] + a01[r] * left
+            if r > 0:
+                t0 = t0 + m00[r] * q0  # one multiply-add after another: two deep on q
+                t0 = t0 + m01[r] * q1
+                t1 = t1 + m10[r] * q0
+                t1 = t1 + m11[r] * q1
+            yq0[r] = t0
+            yq1[r] = t1
+            q0 = t0
+            q1 = t1
+            old = cur
+            cur = new
+
+
+@njit(cache=True)
+def relax_strips_wave(C, S, E, SE, NE, cp, inv, f, b, x, xc, add, y0, y1):
+    """relax_strips_corrected_forward with each strip's back substitution overlapped with
+    the next strip's elimination (_substitute_and_eliminate): the same block Gauss–Seidel
+    sweep, to rounding, in 0.89–0.95× the time on a twin frame's levels 0–3 (measured; the
+    sweep is as much bound by its loads as by its recurrences). y0, y1: scratch of at
+    least 2n (two strips' vectors)."""
+    m, n = C.shape
+    nb = m // 2  # two-column strips; an odd last column is solved alone
+    if y0.shape[0] < 2 * n or y1.shape[0] < 2 * n:
+        raise ValueError("relax_strips_wave needs scratch vectors of at least 2n")
+    if nb == 0:
+        _relax_column(C, S, E, SE, NE, cp, inv, b, x, 0, y0)
+        return
+    for j in range(nb):
+        c = 2 * j
+        if c + 2 < m:
+            for r in range(n):
+                x[c + 2, r] = x[c + 2, r] + xc[j + 1, r] if add else xc[j + 1, r]
+        o = (j % 2) * n
+        t0 = y0[o:o + n]
+        t1 = y1[o:o + n]
+        _strip_rhs(C, S, E, SE, NE, f, b, x, c, t0, t1, c + 2 < m)
+        if j == 0:
+            _eliminate_first(f, t0, t1, c, n)
+        else:
+            op = n - o
+            _substitute_and_eliminate(E, SE, NE, f, x, y0[op:op + n], y1[op:op + n], t0, t1, c, n)
+    o = ((nb - 1) % 2) * n
+    _substitute_last(f, x, y0[o:o + n], y1[o:o + n], 2 * (nb - 1), n)
+    if m % 2 == 1:
+        _relax_column(C, S, E, SE, NE, cp, inv, b, x, m - 1, y0)
 
 
 @njit(cache=True, fastmath={"reassoc", "contract"})  # the dots are reductions: reassoc lets them vectorise
@@ -588,29 +848,43 @@ def interpolation_weights_into(C, S, E, SE, NE, pw, pe):
             pw[i, r] = west
             pe[i, r] = east
     # Thomas on tridiag(−S, west + east + vertical links, −S), two right-hand sides; two
-    # odd columns per pass (the recurrences are latency-bound, a division per row: 0.7× the
-    # time of one at a time, measured)
-    for i0 in range(1, m, 4):
-        cnt = 2 if i0 + 2 < m else 1
+    # odd columns per pass, each with its own variables (the recurrences are latency-bound,
+    # a division per row; values carried in registers, not re-read from the arrays)
+    for ia in range(1, m, 4):
+        ib = ia + 2
+        two = ib < m
+        cpa = pwa = pea = 0.0  # the previous row's cp, pw, pe: column ia …
+        cpb = pwb = peb = 0.0  # … and column ib
         for r in range(n):
-            for q in range(cnt):
-                i = i0 + 2 * q
-                d = pw[i, r] + pe[i, r] + S[i, r]
-                if r > 0:
-                    d += S[i, r - 1] + S[i, r - 1] * cp[q, r - 1]
-                    inv = 1.0 / d
-                    pw[i, r] = (pw[i, r] + S[i, r - 1] * pw[i, r - 1]) * inv
-                    pe[i, r] = (pe[i, r] + S[i, r - 1] * pe[i, r - 1]) * inv
-                else:
-                    inv = 1.0 / d
-                    pw[i, r] *= inv
-                    pe[i, r] *= inv
-                cp[q, r] = -S[i, r] * inv
+            s_up = S[ia, r - 1] if r > 0 else 0.0
+            d = pw[ia, r] + pe[ia, r] + S[ia, r] + s_up + s_up * cpa
+            inv = 1.0 / d
+            pwa = (pw[ia, r] + s_up * pwa) * inv
+            pea = (pe[ia, r] + s_up * pea) * inv
+            pw[ia, r] = pwa
+            pe[ia, r] = pea
+            cpa = -S[ia, r] * inv
+            cp[0, r] = cpa
+            if two:
+                s_up = S[ib, r - 1] if r > 0 else 0.0
+                d = pw[ib, r] + pe[ib, r] + S[ib, r] + s_up + s_up * cpb
+                inv = 1.0 / d
+                pwb = (pw[ib, r] + s_up * pwb) * inv
+                peb = (pe[ib, r] + s_up * peb) * inv
+                pw[ib, r] = pwb
+                pe[ib, r] = peb
+                cpb = -S[ib, r] * inv
+                cp[1, r] = cpb
         for r in range(n - 2, -1, -1):
-            for q in range(cnt):
-                i = i0 + 2 * q
-                pw[i, r] -= cp[q, r] * pw[i, r + 1]
-                pe[i, r] -= cp[q, r] * pe[i, r + 1]
+            pwa = pw[ia, r] - cp[0, r] * pwa
+            pea = pe[ia, r] - cp[0, r] * pea
+            pw[ia, r] = pwa
+            pe[ia, r] = pea
+            if two:
+                pwb = pw[ib, r] - cp[1, r] * pwb
+                peb = pe[ib, r] - cp[1, r] * peb
+                pw[ib, r] = pwb
+                pe[ib, r] = peb
 
 
 def interpolation_weights(C, S, E, SE, NE):
@@ -856,7 +1130,7 @@ def _up(C, S, E, SE, NE, cp, inv, f, pw, pe, b, x, xc, y0, y1, pre):
     if pre:
         relax_strips_corrected(C, S, E, SE, NE, cp, inv, f, b, x, xc, pw, pe, True, y0, y1)
     else:
-        relax_strips_corrected_forward(C, S, E, SE, NE, cp, inv, f, b, x, xc, False, y0, y1)
+        relax_strips_wave(C, S, E, SE, NE, cp, inv, f, b, x, xc, False, y0, y1)
 
 
 @njit(cache=True)
@@ -1207,7 +1481,7 @@ class Workspace:
         # the outer iteration's operator, in float64 (the hierarchy's copy may be float32)
         self.fine64 = (tuple(lists[k][0] for k in ("C", "S", "E", "SE", "NE")) if lists["C"][0].dtype == np.float64
                        else tuple(np.zeros((m, n)) for _ in range(5)))
-        self.y0, self.y1 = np.empty(n), np.empty(n)
+        self.y0, self.y1 = np.empty(2 * n), np.empty(2 * n)  # two strips' vectors (relax_strips_wave)
         # edge weights and the weighted image (image_stencil); float32: numpy's exp is twice
         # as fast there, and a weight's relative rounding (6e-8) is far below the map's accuracy
         self.scratch = np.empty((5, m, n + 2), np.float32)
