@@ -736,51 +736,83 @@ def relax_strips_wave(C, S, E, SE, NE, cp, inv, f, b, x, xc, add, y0, y1):
         _relax_column(C, S, E, SE, NE, cp, inv, b, x, m - 1, y0)
 
 
+@njit(cache=True, fastmath={"reassoc", "contract"}, inline="always")
+def _apply_column(C, S, E, SE, NE, x, out, c, m, n):
+    """Column c of out = A x: one branch-free loop over the inner rows with every
+    neighbour term in it (each array read once, out written once), the two end rows
+    apart."""
+    Cc = C[c]
+    Sc = S[c]
+    xc = x[c]
+    oc = out[c]
+    if n == 1:
+        v = Cc[0] * xc[0]
+        if c > 0:
+            v -= E[c - 1, 0] * x[c - 1, 0]
+        if c < m - 1:
+            v -= E[c, 0] * x[c + 1, 0]
+        oc[0] = v
+        return
+    if 0 < c < m - 1:
+        El = E[c - 1]
+        SEl = SE[c - 1]
+        NEl = NE[c - 1]
+        xl = x[c - 1]
+        Er = E[c]
+        SEr = SE[c]
+        NEr = NE[c]
+        xr = x[c + 1]
+        for r in range(1, n - 1):
+            oc[r] = (Cc[r] * xc[r] - Sc[r - 1] * xc[r - 1] - Sc[r] * xc[r + 1]
+                     - El[r] * xl[r] - SEl[r - 1] * xl[r - 1] - NEl[r + 1] * xl[r + 1]
+                     - Er[r] * xr[r] - SEr[r] * xr[r + 1] - NEr[r] * xr[r - 1])
+    elif c > 0:  # the last column (its own E, SE, NE are 0)
+        El = E[c - 1]
+        SEl = SE[c - 1]
+        NEl = NE[c - 1]
+        xl = x[c - 1]
+        for r in range(1, n - 1):
+            oc[r] = (Cc[r] * xc[r] - Sc[r - 1] * xc[r - 1] - Sc[r] * xc[r + 1]
+                     - El[r] * xl[r] - SEl[r - 1] * xl[r - 1] - NEl[r + 1] * xl[r + 1])
+    elif c < m - 1:  # the first column
+        Er = E[c]
+        SEr = SE[c]
+        NEr = NE[c]
+        xr = x[c + 1]
+        for r in range(1, n - 1):
+            oc[r] = (Cc[r] * xc[r] - Sc[r - 1] * xc[r - 1] - Sc[r] * xc[r + 1]
+                     - Er[r] * xr[r] - SEr[r] * xr[r + 1] - NEr[r] * xr[r - 1])
+    else:  # a single column
+        for r in range(1, n - 1):
+            oc[r] = Cc[r] * xc[r] - Sc[r - 1] * xc[r - 1] - Sc[r] * xc[r + 1]
+    # rows 0 and n − 1 (NE[·, 0] and S, SE[·, n − 1] are 0 but their neighbours are not there)
+    v0 = Cc[0] * xc[0] - Sc[0] * xc[1]
+    v1 = Cc[n - 1] * xc[n - 1] - Sc[n - 2] * xc[n - 2]
+    if c > 0:
+        v0 -= E[c - 1, 0] * x[c - 1, 0] + NE[c - 1, 1] * x[c - 1, 1]
+        v1 -= E[c - 1, n - 1] * x[c - 1, n - 1] + SE[c - 1, n - 2] * x[c - 1, n - 2]
+    if c < m - 1:
+        v0 -= E[c, 0] * x[c + 1, 0] + SE[c, 0] * x[c + 1, 1]
+        v1 -= E[c, n - 1] * x[c + 1, n - 1] + NE[c, n - 1] * x[c + 1, n - 2]
+    oc[0] = v0
+    oc[n - 1] = v1
+
+
 @njit(cache=True, fastmath={"reassoc", "contract"})  # the dots are reductions: reassoc lets them vectorise
 def _apply(C, S, E, SE, NE, x, out, want_dot, u=None, v=None):
     """out = A x for the 9-point stencil; returns (x·out, x·u, x·v) if want_dot (same
-    pass; u, v optional, their products 0 if not given). Column by column, one
-    branch-free loop per neighbour direction: they vectorise (2.3-2.8x faster than one
-    loop with the edge tests inside on the float32 levels, measured; the float64 fine
-    level is memory-bound either way)."""
+    pass; u, v optional, their products 0 if not given). Column by column, with one
+    branch-free loop over a column's inner rows (_apply_column): it vectorises (2.3-2.8x
+    faster than one loop with the edge tests inside on the float32 levels, measured)."""
     m, n = C.shape
     dot = 0.0
     du = 0.0
     dv = 0.0
     for c in range(m):
-        Cc = C[c]
-        Sc = S[c]
-        xc = x[c]
-        oc = out[c]
-        for r in range(n):
-            oc[r] = Cc[r] * xc[r]
-        for r in range(1, n):
-            oc[r] -= Sc[r - 1] * xc[r - 1]
-        for r in range(n - 1):
-            oc[r] -= Sc[r] * xc[r + 1]
-        if c > 0:
-            El = E[c - 1]
-            SEl = SE[c - 1]
-            NEl = NE[c - 1]
-            xl = x[c - 1]
-            for r in range(n):
-                oc[r] -= El[r] * xl[r]
-            for r in range(1, n):
-                oc[r] -= SEl[r - 1] * xl[r - 1]
-            for r in range(n - 1):
-                oc[r] -= NEl[r + 1] * xl[r + 1]
-        if c < m - 1:
-            Er = E[c]
-            SEr = SE[c]
-            NEr = NE[c]
-            xr = x[c + 1]
-            for r in range(n):
-                oc[r] -= Er[r] * xr[r]
-            for r in range(n - 1):
-                oc[r] -= SEr[r] * xr[r + 1]
-            for r in range(1, n):
-                oc[r] -= NEr[r] * xr[r - 1]
+        _apply_column(C, S, E, SE, NE, x, out, c, m, n)
         if want_dot:
+            xc = x[c]
+            oc = out[c]
             for r in range(n):
                 dot += xc[r] * oc[r]
             if u is not None:
