@@ -119,6 +119,23 @@ def test_galerkin_coarse_operator_is_pt_a_p(W):
     assert np.allclose((pw + pe)[1:m - 1:2], 1.0)
 
 
+@pytest.mark.parametrize("H, W", [(3, 2), (3, 5), (4, 1), (6, 2), (12, 7)])  # 1 or n rows, 1 or m columns
+def test_operator_apply_is_the_dense_matrix(H, W):
+    # apply_operator (one loop per column, end rows apart) against the assembled matrix,
+    # on float64 and on float32 stencils (the hierarchy's) with a float64 vector
+    from russ_sim.sensors import _confidence_mg as mg
+
+    stencil = _random_stencil(H, W, seed=H * W)[:5]
+    x = np.random.default_rng(H + W).normal(size=stencil[0].shape)
+    ref = (_dense(*stencil) @ x.ravel()).reshape(x.shape)
+    for dtype, tol in ((np.float64, 1e-12), (np.float32, 1e-6)):
+        st = tuple(a.astype(dtype) for a in stencil)
+        out = np.empty_like(x)
+        mg.apply_operator(*st, x, out)
+        assert np.allclose(out, ref, rtol=tol, atol=tol * np.abs(ref).max()), dtype
+        assert np.isclose(mg.apply_operator_dot(*st, x, out), np.sum(x * ref), rtol=tol * 10)
+
+
 @pytest.mark.parametrize("c", [0, 2, 4])  # strips 0 and 2 are factored top-down (LU), strip 1 bottom-up (UL)
 def test_strip_relaxation_solves_its_two_columns_exactly(c):
     from russ_sim.sensors import _confidence_mg as mg
