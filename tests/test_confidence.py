@@ -136,6 +136,41 @@ def test_operator_apply_is_the_dense_matrix(H, W):
         assert np.isclose(mg.apply_operator_dot(*st, x, out), np.sum(x * ref), rtol=tol * 10)
 
 
+@pytest.mark.parametrize("H, W", [(3, 2), (3, 5), (4, 1), (6, 2), (12, 7)])
+def test_fine_laplacian_apply_is_the_dense_matrix(H, W):
+    # The outer iteration's operator: float32 weights in Laplacian form plus the seed
+    # weights G (apply_fine), against the float64 matrix of the same edge weights.
+    from russ_sim.sensors import _confidence_mg as mg
+    from russ_sim.sensors.confidence import EdgeWeights
+
+    rng = np.random.default_rng(H * W + 1)
+    shapes = [(H - 1, W), (H, W - 1), (H - 1, W - 1), (H - 1, W - 1)]
+    w = EdgeWeights(*(np.exp(-rng.uniform(0.0, 12.0, sh)) + 1e-5 for sh in shapes))
+    ref_stencil = mg.fine_stencil(*w)
+    x = rng.normal(size=ref_stencil[0].shape)
+    ref = (_dense(*ref_stencil[:5]) @ x.ravel()).reshape(x.shape)
+    C, S, E, SE, NE = (np.empty(x.shape, np.float32) for _ in range(5))
+    b, G = np.empty(x.shape), np.empty((x.shape[0], 2))
+    mg.weights_stencil(w, C, S, E, SE, NE, b, G)
+    assert np.array_equal(b, ref_stencil[5])
+    out = np.empty_like(x)
+    dot = mg.apply_fine(S, E, SE, NE, G, x, out)
+    assert np.allclose(out, ref, rtol=1e-6, atol=1e-6 * np.abs(ref).max())
+    assert np.isclose(dot, np.sum(x * ref), rtol=1e-5)
+    # a constant field feels only the seeds: A·1 = G on the first and last rows, 0 between
+    ones = np.ones_like(x)
+    mg.apply_fine(S, E, SE, NE, G, ones, out)
+    seeds = np.zeros_like(x)
+    seeds[:, 0] += G[:, 0]
+    seeds[:, -1] += G[:, 1]
+    assert np.allclose(out, seeds, rtol=1e-12, atol=1e-300)
+    # G's bottom column: the last unseeded row's links to the bottom seeds, from the weights
+    bottom = w.vertical[H - 2].copy()
+    bottom[:-1] += w.diag_down_right[H - 2]  # (H−2, c)–(H−1, c+1)
+    bottom[1:] += w.diag_down_left[H - 2]  # (H−2, c+1)–(H−1, c)
+    assert np.allclose(G[:, 1], bottom, rtol=1e-12)
+
+
 @pytest.mark.parametrize("c", [0, 2, 4])  # strips 0 and 2 are factored top-down (LU), strip 1 bottom-up (UL)
 def test_strip_relaxation_solves_its_two_columns_exactly(c):
     from russ_sim.sensors import _confidence_mg as mg

@@ -159,61 +159,70 @@ def _edge_exponents(image, alpha, beta, gamma, a, e):
 
 
 @njit(cache=True)
-def _assemble(e, eps, C, S, E, SE, NE, b):
-    """fine_stencil from the edge weights e[k, c, i] − eps (layout of _edge_exponents)."""
+def _assemble(e, eps, C, S, E, SE, NE, b, G):
+    """fine_stencil from the edge weights e[k, c, i] − eps (layout of _edge_exponents),
+    node by node (each node's eight weights summed in float64 whatever the arrays'
+    dtype), plus G (W, 2): the weights of the first and last unseeded rows to their seeds,
+    for the outer operator in Laplacian form (apply_fine)."""
     W = e.shape[1]
     H = e.shape[2]
     n = H - 2
-    C[:] = 0.0
-    b[:] = 0.0
     for c in range(W):
-        for i in range(H - 1):
-            wv = e[0, c, i] + eps
-            if i >= 1:
-                C[c, i - 1] += wv
-                if i + 1 <= n:
-                    S[c, i - 1] = wv
-            else:
-                b[c, 0] += wv
-            if i + 1 <= n:
-                C[c, i] += wv
-            if c + 1 < W:
-                wd1 = e[2, c, i] + eps  # (i, c)–(i+1, c+1)
-                wd2 = e[3, c, i] + eps  # (i, c+1)–(i+1, c)
-                if i >= 1:
-                    C[c, i - 1] += wd1
-                    C[c + 1, i - 1] += wd2
-                    if i + 1 <= n:
-                        SE[c, i - 1] = wd1
-                else:
-                    b[c + 1, 0] += wd1
-                    b[c, 0] += wd2
-                if i + 1 <= n:
-                    C[c + 1, i] += wd1
-                    C[c, i] += wd2
-                    NE[c, i] = wd2  # (c, r=i) – (c+1, r−1)
-                if i >= 1:
-                    wh = e[1, c, i] + eps
-                    C[c, i - 1] += wh
-                    C[c + 1, i - 1] += wh
-                    E[c, i - 1] = wh
-        S[c, n - 1] = 0.0
-        SE[c, n - 1] = 0.0
-        NE[c, 0] = 0.0
-    for r in range(n):
-        E[W - 1, r] = 0.0
-        SE[W - 1, r] = 0.0
-        NE[W - 1, r] = 0.0
+        left = c > 0
+        right = c < W - 1
+        for r in range(n):
+            i = r + 1  # image row
+            up = e[0, c, i - 1] + eps
+            down = e[0, c, i] + eps
+            d = up + down
+            if left:
+                d += (e[1, c - 1, i] + eps) + (e[2, c - 1, i - 1] + eps) + (e[3, c - 1, i] + eps)
+            wr = wdr = wur = 0.0
+            if right:
+                wr = e[1, c, i] + eps
+                wdr = e[2, c, i] + eps  # (i, c)–(i+1, c+1)
+                wur = e[3, c, i - 1] + eps  # (i−1, c+1)–(i, c)
+                d += wr + wdr + wur
+            C[c, r] = d
+            S[c, r] = down if r < n - 1 else 0.0
+            E[c, r] = wr
+            SE[c, r] = wdr if r < n - 1 else 0.0
+            NE[c, r] = wur if r > 0 else 0.0
+        top = e[0, c, 0] + eps
+        bottom = e[0, c, H - 2] + eps
+        if left:
+            top += e[2, c - 1, 0] + eps
+            bottom += e[3, c - 1, H - 2] + eps
+        if right:
+            top += e[3, c, 0] + eps
+            bottom += e[2, c, H - 2] + eps
+        b[c, 0] = top
+        for r in range(1, n):
+            b[c, r] = 0.0
+        G[c, 0] = top
+        G[c, 1] = bottom
 
 
-def image_stencil(image, alpha, beta, gamma, eps, C, S, E, SE, NE, b, e):
+def image_stencil(image, alpha, beta, gamma, eps, C, S, E, SE, NE, b, e, G=None):
     """Steps 1–4 of confidence.edge_weights fused with fine_stencil, written into the given
     (W, H−2) arrays; `e` is (5, W, H) scratch. Same numbers as
     fine_stencil(*confidence.edge_weights(image)) up to rounding. The exponentials are
     numpy's (vectorised: 6× numba's scalar exp, measured)."""
     _edge_exponents(image, alpha, beta, gamma, e[4], e[:4])
     np.exp(e[:4], out=e[:4])
-    _assemble(e[:4], eps, C, S, E, SE, NE, b)
+    _assemble(e[:4], eps, C, S, E, SE, NE, b, np.empty((C.shape[0], 2)) if G is None else G)
+
+
+def weights_stencil(w, C, S, E, SE, NE, b, G):
+    """fine_stencil of confidence.EdgeWeights written into the given arrays, with the seed
+    weights G as image_stencil (through the same assembly)."""
+    H, W = w.vertical.shape[0] + 1, w.vertical.shape[1]
+    e = np.zeros((4, W, H))
+    e[0, :, :H - 1] = w.vertical.T
+    e[1, :W - 1, :] = w.horizontal.T
+    e[2, :W - 1, :H - 1] = w.diag_down_right.T
+    e[3, :W - 1, :H - 1] = w.diag_down_left.T
+    _assemble(e, 0.0, C, S, E, SE, NE, b, G)
 
 
 @njit(cache=True, error_model="numpy")  # no zero-division checks in the loop
@@ -824,6 +833,70 @@ def _apply(C, S, E, SE, NE, x, out, want_dot, u=None, v=None):
                 for r in range(n):
                     dv += xc[r] * vc[r]
     return dot, du, dv
+
+
+@njit(cache=True, fastmath={"reassoc", "contract"})  # the dot is a reduction: reassoc lets it vectorise
+def apply_fine(S, E, SE, NE, G, x, out):
+    """out = A x for the fine operator in Laplacian form, Σ_j w_ij (x_i − x_j) + G_i x_i
+    (G: the first and last rows' seed weights, _assemble); returns x·out. It needs no
+    diagonal: the operator is exactly the Laplacian of the stored weights, so they can be
+    float32 (relative rounding 6e-8) with x and out in float64, where a rounded diagonal
+    would ground every node by ~1e-7 against ε-weight (1e-5) links."""
+    m, n = S.shape
+    dot = 0.0
+    for c in range(m):
+        Sc = S[c]
+        xc = x[c]
+        oc = out[c]
+        if n == 1:
+            v = (G[c, 0] + G[c, 1]) * xc[0]
+            if c > 0:
+                v += E[c - 1, 0] * (xc[0] - x[c - 1, 0])
+            if c < m - 1:
+                v += E[c, 0] * (xc[0] - x[c + 1, 0])
+            oc[0] = v
+            dot += xc[0] * v
+            continue
+        for r in range(1, n - 1):
+            xr0 = xc[r]
+            oc[r] = Sc[r - 1] * (xr0 - xc[r - 1]) + Sc[r] * (xr0 - xc[r + 1])
+        v0 = G[c, 0] * xc[0] + Sc[0] * (xc[0] - xc[1])
+        v1 = G[c, 1] * xc[n - 1] + Sc[n - 2] * (xc[n - 1] - xc[n - 2])
+        if c > 0:
+            El = E[c - 1]
+            SEl = SE[c - 1]
+            NEl = NE[c - 1]
+            xl = x[c - 1]
+            for r in range(1, n - 1):
+                xr0 = xc[r]
+                oc[r] += El[r] * (xr0 - xl[r]) + SEl[r - 1] * (xr0 - xl[r - 1]) + NEl[r + 1] * (xr0 - xl[r + 1])
+            v0 += El[0] * (xc[0] - xl[0]) + NEl[1] * (xc[0] - xl[1])
+            v1 += El[n - 1] * (xc[n - 1] - xl[n - 1]) + SEl[n - 2] * (xc[n - 1] - xl[n - 2])
+        if c < m - 1:
+            Er = E[c]
+            SEr = SE[c]
+            NEr = NE[c]
+            xr = x[c + 1]
+            for r in range(1, n - 1):
+                xr0 = xc[r]
+                oc[r] += Er[r] * (xr0 - xr[r]) + SEr[r] * (xr0 - xr[r + 1]) + NEr[r] * (xr0 - xr[r - 1])
+            v0 += Er[0] * (xc[0] - xr[0]) + SEr[0] * (xc[0] - xr[1])
+            v1 += Er[n - 1] * (xc[n - 1] - xr[n - 1]) + NEr[n - 1] * (xc[n - 1] - xr[n - 2])
+        oc[0] = v0
+        oc[n - 1] = v1
+        for r in range(n):
+            dot += xc[r] * oc[r]
+    return dot
+
+
+@njit(cache=True)
+def residual_fine(S, E, SE, NE, G, b, x, out):
+    """out = b − A x with the fine operator in Laplacian form (apply_fine)."""
+    apply_fine(S, E, SE, NE, G, x, out)
+    m, n = S.shape
+    for c in range(m):
+        for r in range(n):
+            out[c, r] = b[c, r] - out[c, r]
 
 
 @njit(cache=True)
@@ -1510,9 +1583,9 @@ class Workspace:
             lists["inv"].append(np.zeros(n, dtype))
             lists["f"].append(np.zeros((max(mk // 2, 1), STRIP_RECORD, n), dtype))
         self.lists = lists
-        # the outer iteration's operator, in float64 (the hierarchy's copy may be float32)
-        self.fine64 = (tuple(lists[k][0] for k in ("C", "S", "E", "SE", "NE")) if lists["C"][0].dtype == np.float64
-                       else tuple(np.zeros((m, n)) for _ in range(5)))
+        # the seed weights of the first and last rows: with them the outer iteration applies
+        # the finest level's stencil (in the hierarchy's dtype) in Laplacian form, apply_fine
+        self.ground = np.zeros((m, 2))
         self.y0, self.y1 = np.empty(2 * n), np.empty(2 * n)  # two strips' vectors (relax_strips_wave)
         # edge weights and the weighted image (image_stencil); float32: numpy's exp is twice
         # as fast there, and a weight's relative rounding (6e-8) is far below the map's accuracy
@@ -1535,8 +1608,9 @@ class Workspace:
         return self._kscratch[k]
 
     def fine(self):
-        """The finest level's stencil arrays (C, S, E, SE, NE) and the right-hand side."""
-        return (*self.fine64, self.rhs)
+        """The finest level's stencil arrays (C, S, E, SE, NE; the hierarchy's dtype) and
+        the right-hand side (float64)."""
+        return (*(self.lists[k][0] for k in ("C", "S", "E", "SE", "NE")), self.rhs)
 
 
 class Hierarchy:

@@ -197,10 +197,7 @@ def _solve_fast(w: EdgeWeights, H: int, W: int, tol: float, x0: np.ndarray | Non
     """Multigrid-preconditioned CG on the same system (see _confidence_mg); returns the
     solution over the unseeded rows and the CG iteration count (−1: exact fallback)."""
     ws = _workspace(W, H - 2)
-    C, S, E, SE, NE, b = ws.fine()
-    for dst, src in zip((C, S, E, SE, NE, b), mg.fine_stencil(w.vertical, w.horizontal, w.diag_down_right,
-                                                                w.diag_down_left)):
-        dst[:] = src
+    mg.weights_stencil(w, *ws.fine(), ws.ground)
     x, iterations = _pcg(ws, tol, x0)
     if iterations < 0:
         return _solve_exact(w, H, W), -1
@@ -215,7 +212,7 @@ def _solve_fast_image(a: np.ndarray, alpha: float, beta: float, gamma: float, to
     ws = _workspace(W, H - 2)
     C, S, E, SE, NE, b = ws.fine()
     mg.image_stencil(np.ascontiguousarray(a, dtype=np.float64), alpha, beta, gamma, EPSILON,
-                     C, S, E, SE, NE, b, ws.scratch)
+                     C, S, E, SE, NE, b, ws.scratch, ws.ground)
     x, iterations = _pcg(ws, tol, x0)
     if iterations < 0:
         return _solve_exact(edge_weights(a, alpha, beta, gamma), H, W), -1
@@ -236,7 +233,7 @@ def _pcg(ws: mg.Workspace, tol: float, x0: np.ndarray | None, k_levels: tuple | 
     x = np.zeros_like(b) if x0 is None else np.array(x0.T, dtype=np.float64, order="C")
     if x0 is not None:  # the cycle has no pre-smoothing: take the start's rough error off first
         hierarchy.smooth(b, x)
-        mg.residual(C, S, E, SE, NE, b, x, r)
+        mg.residual_fine(S, E, SE, NE, ws.ground, b, x, r)
     else:
         r[:] = b
     stop = tol * tol * _dot(b, b)
@@ -247,7 +244,7 @@ def _pcg(ws: mg.Workspace, tol: float, x0: np.ndarray | None, k_levels: tuple | 
     p[:] = z
     iterations = 0
     while True:
-        step = rz / mg.apply_operator_dot(C, S, E, SE, NE, p, Ap)
+        step = rz / mg.apply_fine(S, E, SE, NE, ws.ground, p, Ap)
         rr = _cg_update(step, p, Ap, x, r)
         iterations += 1
         if rr <= stop:
