@@ -496,3 +496,13 @@ def test_cluster_correction_shifts_each_cluster_by_its_optimal_constant(max_size
         zu, zr = h.correct_clusters(z, u, r)
         assert np.abs(z - ref).max() < 1e-9 * np.abs(ref).max()
         assert np.isclose(zu, np.sum(ref * u)) and np.isclose(zr, np.sum(ref * r))
+
+
+def test_image_dtype_does_not_change_the_map():
+    # The compiled stencil reads uint8, float32 and float64 images as they are; any other
+    # dtype is converted. The same values give the same map bit for bit.
+    img = np.clip(speckle_image((90, 60), seed=8, shadow_cols=15), 0, 255).round()
+    ref = confidence_map(img.astype(np.float64))
+    for dtype in (np.uint8, np.float32, np.int16, np.uint16):
+        assert np.array_equal(confidence_map(img.astype(dtype)), ref), dtype
+    assert np.array_equal(confidence_map(np.asfortranarray(img)), ref)

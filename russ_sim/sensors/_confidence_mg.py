@@ -109,13 +109,14 @@ def fine_stencil(wv, wh, wd1, wd2):
 def _edge_exponents(image, alpha, beta, gamma, a, e):
     """Steps 1–3 of confidence.edge_weights: e[k, c, i] = −β·s for the edges of image node
     (i, c): k = 0 down, 1 right, 2 down-right, 3 (i, c+1)–(i+1, c). `a` is (W, H) scratch
-    (the weighted image, transposed)."""
+    (the weighted image, transposed). image: any real dtype (a uint8 B-mode is read as it
+    is, without a float64 copy), its values taken as float64."""
     H, W = image.shape
-    lo = image[0, 0]
-    hi = image[0, 0]
+    lo = np.float64(image[0, 0])
+    hi = lo
     for i in range(H):
         for c in range(W):
-            v = image[i, c]
+            v = np.float64(image[i, c])
             lo = min(lo, v)
             hi = max(hi, v)
     scale = 1.0 / (hi - lo) if hi > lo else 0.0
@@ -123,10 +124,18 @@ def _edge_exponents(image, alpha, beta, gamma, a, e):
     for i in range(H):
         att = 1.0 - np.exp(-alpha * (i * step))
         for c in range(W):
-            a[c, i] = ((image[i, c] - lo) * scale) * att
+            a[c, i] = ((np.float64(image[i, c]) - lo) * scale) * att
     vmax = 0.0  # largest vertical difference
     dmax = 0.0  # largest non-vertical difference
-    e[:] = 0.0
+    # the entries of no edge (last row, last column): never read, zeroed so that the
+    # exponential of the whole array meets no garbage
+    for c in range(W):
+        e[0, c, H - 1] = 0.0
+        e[2, c, H - 1] = 0.0
+        e[3, c, H - 1] = 0.0
+    for k in range(1, 4):
+        for i in range(H):
+            e[k, W - 1, i] = 0.0
     for c in range(W):
         for i in range(H - 1):
             v = abs(a[c, i + 1] - a[c, i])

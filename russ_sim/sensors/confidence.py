@@ -126,10 +126,25 @@ def confidence_map(
             x0 = np.ascontiguousarray(initial[1:-1])
         x, _ = _solve_fast_image(a, alpha, beta, gamma, tol, x0)
     out = np.empty((H, W), dtype=np.float32)
+    if x.T.flags.c_contiguous:  # the fast path's (columns × rows) array: one compiled pass
+        _map_into(x.T, out)
+        return out
     out[0] = 1.0
     out[-1] = 0.0
     out[1:-1] = np.clip(x, 0.0, 1.0)
     return out
+
+
+@njit(cache=True)
+def _map_into(xt, out):
+    """out (H × W) = the seeds and clip(xt.T, 0, 1), xt the (W × H−2) solution."""
+    W, n = xt.shape
+    for c in range(W):
+        out[0, c] = 1.0
+        out[n + 1, c] = 0.0
+    for c in range(W):
+        for r in range(n):
+            out[r + 1, c] = min(max(xt[c, r], 0.0), 1.0)
 
 
 def _degree(w: EdgeWeights, H: int, W: int) -> np.ndarray:
@@ -211,12 +226,20 @@ def _solve_fast_image(a: np.ndarray, alpha: float, beta: float, gamma: float, to
     H, W = a.shape
     ws = _workspace(W, H - 2)
     C, S, E, SE, NE, b = ws.fine()
-    mg.image_stencil(np.ascontiguousarray(a, dtype=np.float64), alpha, beta, gamma, EPSILON,
+    mg.image_stencil(_compiled_image(a), alpha, beta, gamma, EPSILON,
                      C, S, E, SE, NE, b, ws.scratch, ws.ground)
     x, iterations = _pcg(ws, tol, x0)
     if iterations < 0:
         return _solve_exact(edge_weights(a, alpha, beta, gamma), H, W), -1
     return x, iterations
+
+
+def _compiled_image(a: np.ndarray) -> np.ndarray:
+    """The image as the compiled stencil reads it: uint8 (the B-mode), float32 or float64
+    as they are (C order), anything else as float64."""
+    if a.dtype in (np.uint8, np.float32, np.float64):
+        return np.ascontiguousarray(a)
+    return np.ascontiguousarray(a, dtype=np.float64)
 
 
 def _pcg(ws: mg.Workspace, tol: float, x0: np.ndarray | None, k_levels: tuple | None = None) -> tuple[np.ndarray, int]:
