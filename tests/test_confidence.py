@@ -400,13 +400,7 @@ def _cluster_stencil(H=40, W=31, seed=0):
 
 
 def _setup_clusters(h, max_size):
-    from russ_sim.sensors import _confidence_mg as mg
-
-    ws = h.ws
-    ws.n_clusters = mg.cluster_setup(*h.levels[0], *mg.CLUSTER_THRESHOLDS, max_size, ws.run, ws.start, ws.ibuf,
-                                     ws.par0, ws.par1, ws.length, ws.size, ws.lab_run, ws.lab0, ws.lab1, ws.invd0,
-                                     ws.invd1, ws.g0, ws.parent0)
-    return ws.n_clusters
+    return h.setup_clusters(max_size)
 
 
 def _sparse(C, S, E, SE, NE):

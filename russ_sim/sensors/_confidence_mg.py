@@ -1521,10 +1521,31 @@ def cluster_setup(C, S, E, SE, NE, t0, t1, max_size, run, start, ibuf, par0, par
 
 
 @njit(cache=True)
-def cluster_correct(E, SE, NE, z, xc, lab0, lab1, invd0, invd1, g0, parent0, n0, n1, rho0, rho1, u, v):
+def cluster_members(lab0, lab1, m, n, first, rows, m0, m1):
+    """The nodes in a cluster at either level, column by column: column c's are
+    rows[first[c]:first[c+1]], with their labels m0, m1 (−1: none at that level), so that
+    the corrections visit only them. Returns their number."""
+    k = 0
+    for c in range(m):
+        first[c] = k
+        base = c * n
+        for r in range(n):
+            a0 = lab0[base + r]
+            a1 = lab1[base + r]
+            rows[k] = r
+            m0[k] = a0
+            m1[k] = a1
+            k += (a0 >= 0) | (a1 >= 0)  # branch-free: the labels are speckle
+    first[m] = k
+    return k
+
+
+@njit(cache=True, fastmath={"reassoc"})  # the products are reductions: reassoc lets them vectorise
+def cluster_correct(E, SE, NE, z, xc, first, rows, m0, m1, invd0, invd1, g0, parent0, n0, n1, rho0, rho1, u, v):
     """z += the cluster corrections, for z the output of a cycle whose last operation was
     the forward strip sweep after the coarse correction xc (level 1's solution); returns
-    (z·u, z·v) of the corrected z, taken in the same pass (for the outer iteration).
+    (z·u, z·v) of the corrected z (for the outer iteration). The clusters' nodes are
+    listed by cluster_members.
 
     Each cluster's constant is shifted by the energy-optimal amount 1_kᵀ ρ / 1_kᵀ A 1_k
     (ρ = r − A z): all level-0 clusters at once, then the level-1 clusters against the
@@ -1538,21 +1559,20 @@ def cluster_correct(E, SE, NE, z, xc, lab0, lab1, invd0, invd1, g0, parent0, n0,
     rho1[:n1] = 0.0
     for c in range(1, m - 1, 2):
         J = (c + 1) // 2
-        base = c * n
-        for r in range(n):
-            k0 = lab0[base + r]
-            k1 = lab1[base + r]
-            if k0 < 0 and k1 < 0:
-                continue
-            res = E[c, r] * (z[c + 1, r] - xc[J, r])
+        zr = z[c + 1]
+        xr = xc[J]
+        Ec = E[c]
+        SEc = SE[c]
+        NEc = NE[c]
+        for k in range(first[c], first[c + 1]):
+            r = rows[k]
+            res = Ec[r] * (zr[r] - xr[r])
             if r < n - 1:
-                res += SE[c, r] * (z[c + 1, r + 1] - xc[J, r + 1])
+                res += SEc[r] * (zr[r + 1] - xr[r + 1])
             if r > 0:
-                res += NE[c, r] * (z[c + 1, r - 1] - xc[J, r - 1])
-            if k0 >= 0:
-                rho0[k0] += res
-            if k1 >= 0:
-                rho1[k1] += res
+                res += NEc[r] * (zr[r - 1] - xr[r - 1])
+            rho0[m0[k]] += res  # entry −1 (no cluster) collects the rest and is reset below
+            rho1[m1[k]] += res
     for k in range(n0):
         rho0[k] *= invd0[k]  # now the level-0 shifts
         K = parent0[k]
@@ -1562,15 +1582,19 @@ def cluster_correct(E, SE, NE, z, xc, lab0, lab1, invd0, invd1, g0, parent0, n0,
         rho1[k] *= invd1[k]
     rho0[-1] = 0.0  # the entry of the nodes of no cluster (label −1)
     rho1[-1] = 0.0
+    for c in range(m):
+        zc = z[c]
+        for k in range(first[c], first[c + 1]):
+            zc[rows[k]] += rho0[m0[k]] + rho1[m1[k]]
     zu = 0.0
     zv = 0.0
     for c in range(m):
-        base = c * n
+        zc = z[c]
+        uc = u[c]
+        vc = v[c]
         for r in range(n):
-            zz = z[c, r] + rho0[lab0[base + r]] + rho1[lab1[base + r]]
-            z[c, r] = zz
-            zu += zz * u[c, r]
-            zv += zz * v[c, r]
+            zu += zc[r] * uc[r]
+            zv += zc[r] * vc[r]
     return zu, zv
 
 
@@ -1609,6 +1633,8 @@ class Workspace:
         self.parent0 = np.empty(N // 2 + 2, np.int32)
         self.rho0, self.rho1 = np.empty(N // 2 + 2), np.empty(N // 2 + 2)
         self.n_clusters = (0, 0)
+        self.first = np.empty(m + 1, np.int32)  # the clusters' nodes (cluster_members)
+        self.rows, self.m0, self.m1 = (np.empty(N, np.int32) for _ in range(3))
         self.cg = tuple(np.empty((m, n)) for _ in range(4))  # r, z, p, Ap of conjugate gradients
 
     def kscratch(self, k: int) -> tuple:
@@ -1639,9 +1665,16 @@ class Hierarchy:
         self.levels = [tuple(L[k][i] for k in ("C", "S", "E", "SE", "NE")) for i in range(len(L["C"]))]
         self.clusters = bool(clusters)
         if clusters:
-            ws.n_clusters = cluster_setup(*self.levels[0], CLUSTER_THRESHOLDS[0], CLUSTER_THRESHOLDS[1],
-                                          CLUSTER_MAX_SIZE, ws.run, ws.start, ws.ibuf, ws.par0, ws.par1, ws.length,
-                                          ws.size, ws.lab_run, ws.lab0, ws.lab1, ws.invd0, ws.invd1, ws.g0, ws.parent0)
+            self.setup_clusters()
+
+    def setup_clusters(self, max_size: int = CLUSTER_MAX_SIZE) -> tuple[int, int]:
+        """The clusters of the finest level (cluster_setup) and their node lists."""
+        ws = self.ws
+        ws.n_clusters = cluster_setup(*self.levels[0], CLUSTER_THRESHOLDS[0], CLUSTER_THRESHOLDS[1], max_size,
+                                      ws.run, ws.start, ws.ibuf, ws.par0, ws.par1, ws.length, ws.size, ws.lab_run,
+                                      ws.lab0, ws.lab1, ws.invd0, ws.invd1, ws.g0, ws.parent0)
+        cluster_members(ws.lab0, ws.lab1, *ws.shape, ws.first, ws.rows, ws.m0, ws.m1)
+        return ws.n_clusters
 
     def v_cycle_into(self, b: np.ndarray, x: np.ndarray) -> None:
         """x = V-cycle(b): one symmetric V(1,1)-cycle from a zero guess, an SPD
@@ -1657,9 +1690,9 @@ class Hierarchy:
         if not self.clusters or len(self.levels) < 2:
             return _dots(z, u, v)
         L = ws.lists
-        return cluster_correct(L["E"][0], L["SE"][0], L["NE"][0], z, L["x"][1], ws.lab0, ws.lab1, ws.invd0,
-                               ws.invd1, ws.g0, ws.parent0, ws.n_clusters[0], ws.n_clusters[1], ws.rho0, ws.rho1,
-                               u, v)
+        return cluster_correct(L["E"][0], L["SE"][0], L["NE"][0], z, L["x"][1], ws.first, ws.rows, ws.m0, ws.m1,
+                               ws.invd0, ws.invd1, ws.g0, ws.parent0, ws.n_clusters[0], ws.n_clusters[1], ws.rho0,
+                               ws.rho1, u, v)
 
     def smooth(self, b: np.ndarray, x: np.ndarray, reverse: bool = False) -> None:
         """One block Gauss–Seidel strip sweep on the finest level, in place."""
