@@ -94,11 +94,11 @@ def _dense(C, S, E, SE, NE):
     return A
 
 
-@pytest.mark.parametrize("W", [6, 7])
-def test_galerkin_coarse_operator_is_pt_a_p(W):
+@pytest.mark.parametrize("H, W", [(9, 6), (9, 7), (9, 1), (9, 2), (9, 3), (3, 5), (4, 4)])
+def test_galerkin_coarse_operator_is_pt_a_p(H, W):
     from russ_sim.sensors import _confidence_mg as mg
 
-    C, S, E, SE, NE, _ = _random_stencil(9, W)
+    C, S, E, SE, NE, _ = _random_stencil(H, W)
     A = _dense(C, S, E, SE, NE)
     assert np.allclose(A, A.T)
     pw, pe = mg.interpolation_weights(C, S, E, SE, NE)

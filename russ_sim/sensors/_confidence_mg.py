@@ -1078,47 +1078,69 @@ def _ap_column(C, S, E, SE, NE, W1, W2, c, out):
             out[0, k + 1, r] += a * W2[c - 1, r - 1]
 
 
-@njit(cache=True)
+@njit(cache=True, fastmath={"contract"})
 def galerkin_into(C, S, E, SE, NE, pw, pe, Cc, Sc, Ec, SEc, NEc):
     """Pᵀ A P on the coarse grid of columns 0, 2, 4, … (a 9-point stencil again).
 
-    Per coarse column J: the rows of AP of fine columns 2J−1, 2J, 2J+1 (each fine node
-    against coarse columns c//2 − 1 … c//2 + 2), then Pᵀ(AP) for the five stored
-    directions only (pw, pe as from interpolation_weights: the parent weights)."""
+    P keeps rows: coarse column J is fine column 2J with weight 1 and the odd columns
+    2J ∓ 1 with a(r) = pe[2J−1, r], b(r) = pw[2J+1, r] (interpolation_weights). Written
+    out per coarse node (one vectorised loop over the rows of each coarse column; the
+    products of the 9-point stencil with P's three columns, term by term):
+      C_J  = a² C_{2J−1} + C_{2J} + b² C_{2J+1} − 2a E_{2J−1} − 2b E_{2J}
+      S_J  = a a⁺ S_{2J−1} + S_{2J} + b b⁺ S_{2J+1} + a SE_{2J−1} + a⁺ NE⁺_{2J−1} + b⁺ SE_{2J} + b NE⁺_{2J}
+      E_J  = p_e E_{2J} + p_w E_{2J+1} − p_w p_e C_{2J+1}
+      SE_J = p_e⁺ SE_{2J} + p_w p_e⁺ S_{2J+1} + p_w SE_{2J+1}
+      NE_J = p_e⁻ NE_{2J} + p_w p_e⁻ S⁻_{2J+1} + p_w NE_{2J+1}
+    (⁺, ⁻: at row r ± 1; p_w, p_e: column 2J+1's weights; stored as positive weights,
+    A = C − couplings)."""
     m, n = C.shape
     mc = (m + 1) // 2
-    prev = np.zeros((3, 4, n))  # AP row of column 2J − 1
-    cur = np.zeros((3, 4, n))
-    nxt = np.zeros((3, 4, n))
     for J in range(mc):
         c = 2 * J
-        _ap_column(C, S, E, SE, NE, pw, pe, c, cur)
-        if c + 1 < m:
-            _ap_column(C, S, E, SE, NE, pw, pe, c + 1, nxt)
+        Cc_ = Cc[J]
+        Sc_ = Sc[J]
+        Ec_ = Ec[J]
+        SEc_ = SEc[J]
+        NEc_ = NEc[J]
+        C0 = C[c]
+        S0 = S[c]
         for r in range(n):
-            # f = 2J (weight 1, base J), 2J−1 (pe, base J−1), 2J+1 (pw, base J)
-            cc = cur[1, 1, r]
-            ss = cur[2, 1, r]
-            ee = cur[1, 2, r]
-            se = cur[2, 2, r]
-            ne = cur[0, 2, r]
-            if c - 1 >= 0:
-                w = pe[c - 1, r]
-                cc += w * prev[1, 2, r]
-                ss += w * prev[2, 2, r]
-            if c + 1 < m:
-                w = pw[c + 1, r]
-                cc += w * nxt[1, 1, r]
-                ss += w * nxt[2, 1, r]
-                ee += w * nxt[1, 2, r]
-                se += w * nxt[2, 2, r]
-                ne += w * nxt[0, 2, r]
-            Cc[J, r] = cc
-            Sc[J, r] = -ss
-            Ec[J, r] = -ee
-            SEc[J, r] = -se
-            NEc[J, r] = -ne
-        prev, nxt = nxt, prev
+            Cc_[r] = C0[r]
+            Sc_[r] = S0[r]
+            Ec_[r] = 0.0
+            SEc_[r] = 0.0
+            NEc_[r] = 0.0
+        if c > 0:  # the odd column to the left, weight a = pe[c − 1]
+            a = pe[c - 1]
+            Cl = C[c - 1]
+            Sl = S[c - 1]
+            El = E[c - 1]
+            SEl = SE[c - 1]
+            NEl = NE[c - 1]
+            for r in range(n - 1):
+                Sc_[r] += a[r] * a[r + 1] * Sl[r] + a[r] * SEl[r] + a[r + 1] * NEl[r + 1]
+            for r in range(n):
+                Cc_[r] += a[r] * (a[r] * Cl[r] - 2.0 * El[r])
+        if c + 1 < m:  # the odd column to the right: b = pw[c + 1] here, pe[c + 1] for J + 1
+            b = pw[c + 1]
+            e = pe[c + 1]
+            Cr = C[c + 1]
+            Sr = S[c + 1]
+            Er = E[c + 1]
+            SEr = SE[c + 1]
+            NEr = NE[c + 1]
+            E0 = E[c]
+            SE0 = SE[c]
+            NE0 = NE[c]
+            for r in range(n - 1):
+                Sc_[r] += b[r] * b[r + 1] * Sr[r] + b[r + 1] * SE0[r] + b[r] * NE0[r + 1]
+                SEc_[r] = e[r + 1] * (SE0[r] + b[r] * Sr[r]) + b[r] * SEr[r]
+            for r in range(1, n):
+                NEc_[r] = e[r - 1] * (NE0[r] + b[r] * Sr[r - 1]) + b[r] * NEr[r]
+            for r in range(n):
+                Cc_[r] += b[r] * (b[r] * Cr[r] - 2.0 * E0[r])
+                Ec_[r] = e[r] * (E0[r] - b[r] * Cr[r]) + b[r] * Er[r]
+        Sc_[n - 1] = 0.0
 
 
 def galerkin(C, S, E, SE, NE, pw, pe):
