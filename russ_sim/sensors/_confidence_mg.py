@@ -538,7 +538,8 @@ def relax_strips_corrected_forward(C, S, E, SE, NE, cp, inv, f, b, x, xc, add, y
     relaxed, so the only corrected values ever read are those of its right neighbour,
     an even column, i.e. a coarse point, where P is the identity: one column copy per
     block and no interpolation weights. add: x holds a pre-smoothed iterate (x += P xc);
-    otherwise x was 0 (x = P xc) and need not be set."""
+    otherwise x was 0 (x = P xc) and need not be set. The cycles use relax_strips_wave,
+    the same sweep with the strips' recurrences overlapped; this one is its plain form."""
     m, n = C.shape
     nb = (m + 1) // 2
     for j in range(nb):
@@ -1025,57 +1026,6 @@ def _entry(C, S, E, SE, NE, c, r, dc, dr):
     if dr == 0:
         return -E[c - 1, r]
     return -NE[c - 1, r + 1] if dr == 1 else -SE[c - 1, r - 1]
-
-
-@njit(cache=True)
-def _ap_column(C, S, E, SE, NE, W1, W2, c, out):
-    """Row c of A·P: fine column c against coarse columns c//2 − 1 … c//2 + 2, as
-    out[dr + 1, G − c//2 + 1, r] (a small buffer, reused: the full A·P does not fit cache).
-    Node g's parents are column g//2 with weight W1 and g//2 + 1 with weight W2."""
-    m, n = C.shape
-    out[:] = 0.0
-    base = c // 2
-    k = 1
-    for r in range(n):
-        a = C[c, r]
-        out[1, k, r] += a * W1[c, r]
-        out[1, k + 1, r] += a * W2[c, r]
-    for r in range(n - 1):
-        a = -S[c, r]
-        out[2, k, r] += a * W1[c, r + 1]
-        out[2, k + 1, r] += a * W2[c, r + 1]
-    for r in range(1, n):
-        a = -S[c, r - 1]
-        out[0, k, r] += a * W1[c, r - 1]
-        out[0, k + 1, r] += a * W2[c, r - 1]
-    if c + 1 < m:
-        k = (c + 1) // 2 - base + 1
-        for r in range(n):
-            a = -E[c, r]
-            out[1, k, r] += a * W1[c + 1, r]
-            out[1, k + 1, r] += a * W2[c + 1, r]
-        for r in range(n - 1):
-            a = -SE[c, r]
-            out[2, k, r] += a * W1[c + 1, r + 1]
-            out[2, k + 1, r] += a * W2[c + 1, r + 1]
-        for r in range(1, n):
-            a = -NE[c, r]
-            out[0, k, r] += a * W1[c + 1, r - 1]
-            out[0, k + 1, r] += a * W2[c + 1, r - 1]
-    if c > 0:
-        k = (c - 1) // 2 - base + 1
-        for r in range(n):
-            a = -E[c - 1, r]
-            out[1, k, r] += a * W1[c - 1, r]
-            out[1, k + 1, r] += a * W2[c - 1, r]
-        for r in range(n - 1):
-            a = -NE[c - 1, r + 1]
-            out[2, k, r] += a * W1[c - 1, r + 1]
-            out[2, k + 1, r] += a * W2[c - 1, r + 1]
-        for r in range(1, n):
-            a = -SE[c - 1, r - 1]
-            out[0, k, r] += a * W1[c - 1, r - 1]
-            out[0, k + 1, r] += a * W2[c - 1, r - 1]
 
 
 @njit(cache=True, fastmath={"contract"})
