@@ -1597,6 +1597,7 @@ class Workspace:
         self.scratch = np.empty((5, m, n + 2), np.float32)
         self._kscratch = {}  # level: the K-cycle's five vectors there (allocated on first use)
         self.rhs = np.empty((m, n))
+        self.x = np.empty((m, n))  # the outer iterate
         N = m * n
         self.run, self.start, self.par0, self.par1, self.length, self.size, self.lab_run, self.lab0, self.lab1 = (
             np.empty(N, np.int32) for _ in range(9))

@@ -216,13 +216,14 @@ def _solve_fast(w: EdgeWeights, H: int, W: int, tol: float, x0: np.ndarray | Non
     x, iterations = _pcg(ws, tol, x0)
     if iterations < 0:
         return _solve_exact(w, H, W), -1
-    return x, iterations
+    return x.copy(), iterations  # the workspace's iterate is reused by the next solve
 
 
 def _solve_fast_image(a: np.ndarray, alpha: float, beta: float, gamma: float, tol: float,
                       x0: np.ndarray | None) -> tuple[np.ndarray, int]:
     """As _solve_fast, with the edge weights computed in the same compiled pass that
-    assembles the stencil (same numbers as edge_weights + fine_stencil, to rounding)."""
+    assembles the stencil (same numbers as edge_weights + fine_stencil, to rounding). The
+    solution returned is the workspace's: valid until the next solve of this shape."""
     H, W = a.shape
     ws = _workspace(W, H - 2)
     C, S, E, SE, NE, b = ws.fine()
@@ -253,7 +254,11 @@ def _pcg(ws: mg.Workspace, tol: float, x0: np.ndarray | None, k_levels: tuple | 
     pre = tol < SYMMETRIC_BELOW
     hierarchy = mg.Hierarchy(C, S, E, SE, NE, workspace=ws, clusters=not pre)
     r, z, p, Ap = ws.cg
-    x = np.zeros_like(b) if x0 is None else np.array(x0.T, dtype=np.float64, order="C")
+    x = ws.x  # valid until the next solve on this workspace (confidence_map copies it out)
+    if x0 is None:
+        x[:] = 0.0
+    else:
+        x[:] = x0.T
     if x0 is not None:  # the cycle has no pre-smoothing: take the start's rough error off first
         hierarchy.smooth(b, x)
         mg.residual_fine(S, E, SE, NE, ws.ground, b, x, r)
