@@ -92,12 +92,13 @@ def main() -> int:
         more_twins.append((f"twin at x={x_arm:+.2f} m, dy={dy * 1e3:+.0f} mm", probe.render(data).image))
     img0 = speckle_image(seed=0, shadow_cols=60, lumen=((250, 190), 40))
     img1 = speckle_image(seed=1, shadow_cols=60, lumen=((252, 190), 40))
-    reps = max(3, args.frames // 10)
+    reps = max(5, args.frames // 3)  # the fast map: as many calls as camera frames / 3 (10 by default)
+    reps_exact = 3  # the SuperLU reference takes ~1.2 s a call
     conf = {}
     frames = [("twin", twin, None)] + [(f"twin{i + 2}", img, None) for i, (_, img) in enumerate(more_twins)]
     for name, img, prev in frames + [("shadow", img1, img0)]:
         exact = confidence_map(img, method="exact")
-        entry = {"exact_ms": _median_ms(lambda img=img: confidence_map(img, method="exact"), reps),
+        entry = {"exact_ms": _median_ms(lambda img=img: confidence_map(img, method="exact"), reps_exact),
                  "fast_ms": _median_ms(lambda img=img: confidence_map(img, method="fast"), reps),
                  "iterations": _solve_fast(edge_weights(img), *img.shape, TOL, None)[1]}
         err = np.abs(confidence_map(img, method="fast") - exact)
@@ -119,14 +120,16 @@ def main() -> int:
     print(f"  ground-truth segmentation (on request): {res['segmentation_ms'][0]:.1f} ms")
     print(f"  B-mode 375x550 (probe pressed on the arm): {res['bmode_ms'][0]:.1f} ms (best {res['bmode_ms'][2]:.1f})   goal ≤ 10 ms")
     labels = [("twin", "twin B-mode frame")] + [(f"twin{i + 2}", lab) for i, (lab, _) in enumerate(more_twins)]
-    for name, label in labels + [("shadow", "speckle + lumen + 60-column shadow")]:
+    print(f"  confidence map 550x375 (fast: median of {reps} calls; exact: of {reps_exact}):")
+    for name, label in labels + [("shadow", "synthetic speckle + lumen + 60-column shadow")]:
         e = conf[name]
-        print(f"  confidence map 550x375, {label}: exact (SuperLU) {e['exact_ms'][0]:.0f} ms; "
+        goal = "goal ≤ 50 ms" if name != "shadow" else "(a stress frame: the goal is for twin frames)"
+        print(f"    {label}: exact (SuperLU) {e['exact_ms'][0]:.0f} ms; "
               f"fast (tol {TOL:g}) {e['fast_ms'][0]:.0f} ms (best {e['fast_ms'][2]:.0f}, {e['iterations']} CG iterations, "
               f"{e['exact_ms'][0] / e['fast_ms'][0]:.1f}x faster), error vs exact mean "
-              f"{e['fast_error_mean_max'][0]:.4f} / max {e['fast_error_mean_max'][1]:.4f}   goal ≤ 50 ms")
+              f"{e['fast_error_mean_max'][0]:.4f} / max {e['fast_error_mean_max'][1]:.4f}   {goal}")
         if "warm_ms" in e:
-            print(f"    warm-started from the previous frame's map: {e['warm_ms'][0]:.0f} ms, error mean "
+            print(f"      warm-started from the previous frame's map: {e['warm_ms'][0]:.0f} ms, error mean "
                   f"{e['warm_error_mean_max'][0]:.4f} / max {e['warm_error_mean_max'][1]:.4f}")
     if args.out:
         out = {"figures_ms": res, "settings": {"camera": cfg.__dict__},

@@ -37,17 +37,19 @@ below (Dendy's black-box idea, coarsened in x only) is O(N) in setup and cycle.
     their diagonals (measured, all clusters' exact Galerkin solve: the same iterations).
 
   * storage: the hierarchy (every level's stencil, strip factors, interpolation weights
-    and cycle vectors) is float32 and the outer CG with its operator float64; the cycles
-    stream these arrays, so halving them gives 0.93× the time per frame (measured
-    interleaved against float64 on 13 frames), with the same iteration counts and the
-    same error against the exact map to 1e-4.
+    and cycle vectors) is float32; the cycles stream these arrays, so halving them gives
+    0.93× the time per frame (measured interleaved against float64 on 13 frames), with
+    the same iteration counts and the same error against the exact map to 1e-4. The
+    outer CG's vectors are float64, and its operator is the finest float32 stencil in
+    Laplacian form (apply_fine: no rounded diagonal, which in an earlier float32 outer
+    operator had left an error of mean 0.014 / max 0.127).
 
 Measured on 84 twin B-mode frames (550×375; probe pressed at random points along and
 across the arm, 1–8 N, tilted up to ±0.25 rad, i.e. partly uncoupled with shadows),
 against the exact map, worst frame: the previous scheme (K-cycle on level 2 only, backward
 sweeps, no clusters; tol 4e-6) took 7–12 iterations and missed the accuracy goal (max
 < 0.05) on 4 frames (max 0.062); this one takes 4–5 iterations at tol 1e-5, mean ≤ 0.0042
-/ max ≤ 0.034. Iterations to max < 0.035 and mean < 0.007 on the worst of 40 frames: the
+/ max ≤ 0.034 (a second set of 84: mean ≤ 0.0045 / max ≤ 0.048). Iterations to max < 0.035 and mean < 0.007 on the worst of 40 frames: the
 K-cycle on levels 1+2 4, on level 2 alone 7, at 1.6× the cost per cycle; without the
 clusters more than 8, with one threshold level 6. Not kept: K on levels 1+3, 1+4, 1+2+3
 (no faster: more iterations, or one fewer at more per cycle), zebra strip order (same count as

@@ -27,7 +27,10 @@ Two solvers of the SAME linear system:
     frames (probe pressed at random points along and across the arm, 1–8 N, tilted up to
     ±0.25 rad, partly uncoupled; rendered as in tests/test_confidence.py), worst frame:
     tol 1e-5 mean 0.0042 / max 0.034 (4 iterations on 79 frames, 5 on 5); 8e-6 mean
-    0.0041 / max 0.030 (5 on 21); 1.3e-5 max 0.051 (3 on 14 frames).
+    0.0041 / max 0.030 (5 on 21); 1.3e-5 max 0.051 (3 on 14 frames). A second set of 84,
+    rendered in the same ranges with the current code: tol 1e-5 mean 0.0045 / max 0.048
+    (4 iterations on 71, 5 on 11; one frame tilted 0.24 rad holds the max down to tol
+    9e-6), 8e-6 max 0.033 (5 on 38), 1.3e-5 max 0.059.
     Solving a downsampled image instead is not a valid shortcut (mean error 0.17–0.24,
     FACTS.md §9): the full-resolution system is solved.
 """
@@ -105,8 +108,9 @@ def confidence_map(
 
     method: "fast" (multigrid-preconditioned CG, default) or "exact" (direct sparse solve).
     tol: relative residual at which "fast" stops. The default 1e-5 keeps the error
-    against "exact" at mean ≤ 0.0042 / max ≤ 0.034 on 84 twin frames (the goal is < 0.01
-    / < 0.05); smaller values trade time for accuracy. initial: a previous map of the same
+    against "exact" at mean ≤ 0.0045 / max ≤ 0.048 on two sets of 84 twin frames (the goal
+    is < 0.01 / < 0.05); smaller values trade time for accuracy (8e-6: max 0.033, a fifth
+    iteration on 45 % of the frames). initial: a previous map of the same
     shape to start "fast" from (consecutive frames of a sweep are similar). If "fast" has
     not converged after `MAX_ITERATIONS`, the exact solve is used and a RuntimeWarning
     says so.
