@@ -1315,15 +1315,16 @@ def _label_sets(par, length, size, lab, R, max_size):
 
 @njit(cache=True)
 def cluster_setup(C, S, E, SE, NE, t0, t1, max_size, run, start, ibuf, par0, par1, length, size, lab_run, lab0, lab1,
-                  invd0, invd1, g0, parent0):
+                  invd0, invd1, g0, parent0, first, rows, m0, m1):
     """The clusters: level 0 the connected sets of edges with weight ≥ t0, level 1 those of
     weight ≥ t1 (t1 < t0, so each level-1 cluster is a union of level-0 ones and single
     nodes), each kept if it has 2 … max_size nodes. lab0, lab1 (m·n, node c·n + r): the
     node's cluster or −1; invd: 1 / (1_kᵀ A 1_k); g0[k] = 1_Kᵀ A 1_k and parent0[k] = K
     for the level-1 cluster K holding level-0 cluster k (−1: none kept); these four have
-    room for one more entry, written by the nodes of no cluster. Returns (n0, n1).
-    The rest: int32 scratch of m·n (run, start, par0, par1, length, size, lab_run) and
-    6·n (ibuf). (numba passes every array argument of a call with a reference count: a
+    room for one more entry, written by the nodes of no cluster; first, rows, m0, m1: the
+    clusters' nodes (cluster_members), listed before the diagonals so that these visit
+    only them. Returns (n0, n1). The rest: int32 scratch of m·n (run, start, par0, par1,
+    length, size, lab_run) and 6·n (ibuf). (numba passes every array argument of a call with a reference count: a
     helper called per node or union costs ~100 ns, measured, so the loops are written out.)
 
     Union-find on the vertical runs of links ≥ t0 (run[i]: node i's run), so that an
@@ -1416,13 +1417,13 @@ def cluster_setup(C, S, E, SE, NE, t0, t1, max_size, run, start, ibuf, par0, par
     invd1[: n1 + 1] = 0.0
     g0[: n0 + 1] = 0.0
     invd0[-1] = 0.0
+    cluster_members(lab0, lab1, m, n, first, rows, m0, m1)  # then no branch on the speckle per node
     for c in range(m):
-        for r in range(n):
+        for k in range(first[c], first[c + 1]):
+            r = rows[k]
             i = c * n + r
-            a0 = lab0[i]
-            a1 = lab1[i]
-            if a0 < 0 and a1 < 0:
-                continue
+            a0 = m0[k]
+            a1 = m1[k]
             v0 = C[c, r]  # minus the links to the same cluster, level 0 and 1
             v1 = C[c, r]
             if 0 < c < m - 1 and 0 < r < n - 1:  # interior: branch-free (lab == a as 0 / 1)
@@ -1647,8 +1648,8 @@ class Hierarchy:
         ws = self.ws
         ws.n_clusters = cluster_setup(*self.levels[0], CLUSTER_THRESHOLDS[0], CLUSTER_THRESHOLDS[1], max_size,
                                       ws.run, ws.start, ws.ibuf, ws.par0, ws.par1, ws.length, ws.size, ws.lab_run,
-                                      ws.lab0, ws.lab1, ws.invd0, ws.invd1, ws.g0, ws.parent0)
-        cluster_members(ws.lab0, ws.lab1, *ws.shape, ws.first, ws.rows, ws.m0, ws.m1)
+                                      ws.lab0, ws.lab1, ws.invd0, ws.invd1, ws.g0, ws.parent0, ws.first, ws.rows,
+                                      ws.m0, ws.m1)
         return ws.n_clusters
 
     def v_cycle_into(self, b: np.ndarray, x: np.ndarray) -> None:
