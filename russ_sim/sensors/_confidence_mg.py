@@ -107,30 +107,30 @@ def fine_stencil(wv, wh, wd1, wd2):
     return C, S, E, SE, NE, b
 
 
-@njit(cache=True)
 def _edge_exponents(image, alpha, beta, gamma, a, e):
     """Steps 1–3 of confidence.edge_weights: e[k, c, i] = −β·s for the edges of image node
     (i, c): k = 0 down, 1 right, 2 down-right, 3 (i, c+1)–(i+1, c). `a` is (W, H) scratch
     (the weighted image, transposed). image: any real dtype (a uint8 B-mode is read as it
-    is, without a float64 copy), its values taken as float64."""
+    is, without a float64 copy), its values taken as float64. The extrema are numpy's:
+    numba leaves a max reduction in a loop scalar (measured: the differences pass 0.80 ms
+    with the maxima in it, 0.16 ms without, plus 0.17 ms for numpy's maxima after)."""
+    lo = float(image.min())
+    hi = float(image.max())
+    _edge_differences(image, alpha, lo, 1.0 / (hi - lo) if hi > lo else 0.0, a, e)
+    _edge_scale(e, float(e[0].max()), float(e[1:].max()), beta, gamma)
+
+
+@njit(cache=True)
+def _edge_differences(image, alpha, lo, scale, a, e):
+    """The weighted image a (transposed) and the absolute differences across each edge."""
     H, W = image.shape
-    lo = np.float64(image[0, 0])
-    hi = lo
-    for i in range(H):
-        for c in range(W):
-            v = np.float64(image[i, c])
-            lo = min(lo, v)
-            hi = max(hi, v)
-    scale = 1.0 / (hi - lo) if hi > lo else 0.0
     step = 1.0 / (H - 1)
     for i in range(H):
         att = 1.0 - np.exp(-alpha * (i * step))
         for c in range(W):
             a[c, i] = ((np.float64(image[i, c]) - lo) * scale) * att
-    vmax = 0.0  # largest vertical difference
-    dmax = 0.0  # largest non-vertical difference
     # the entries of no edge (last row, last column): never read, zeroed so that the
-    # exponential of the whole array meets no garbage
+    # exponential of the whole array meets no garbage (and the maxima no stale value)
     for c in range(W):
         e[0, c, H - 1] = 0.0
         e[2, c, H - 1] = 0.0
@@ -140,20 +140,21 @@ def _edge_exponents(image, alpha, beta, gamma, a, e):
             e[k, W - 1, i] = 0.0
     for c in range(W):
         for i in range(H - 1):
-            v = abs(a[c, i + 1] - a[c, i])
-            e[0, c, i] = v
-            vmax = max(vmax, v)
+            e[0, c, i] = abs(a[c, i + 1] - a[c, i])
         if c + 1 < W:
             for i in range(H):
-                v = abs(a[c + 1, i] - a[c, i])
-                e[1, c, i] = v
-                dmax = max(dmax, v)
+                e[1, c, i] = abs(a[c + 1, i] - a[c, i])
             for i in range(H - 1):
-                v1 = abs(a[c + 1, i + 1] - a[c, i])
-                v2 = abs(a[c, i + 1] - a[c + 1, i])
-                e[2, c, i] = v1
-                e[3, c, i] = v2
-                dmax = max(dmax, max(v1, v2))
+                e[2, c, i] = abs(a[c + 1, i + 1] - a[c, i])
+                e[3, c, i] = abs(a[c, i + 1] - a[c + 1, i])
+
+
+@njit(cache=True)
+def _edge_scale(e, vmax, dmax, beta, gamma):
+    """The two normalisations and γ of the reference code, then −β·s (vmax, dmax: the
+    largest vertical and non-vertical difference)."""
+    W = e.shape[1]
+    H = e.shape[2]
     s1 = max(vmax, dmax)
     k1 = 1.0 / s1 if s1 > 0 else 1.0
     s2 = max(vmax * k1, dmax * k1 + gamma)
