@@ -133,7 +133,7 @@ def test_operator_apply_is_the_dense_matrix(H, W):
         out = np.empty_like(x)
         mg.apply_operator(*st, x, out)
         assert np.allclose(out, ref, rtol=tol, atol=tol * np.abs(ref).max()), dtype
-        assert np.isclose(mg.apply_operator_dot(*st, x, out), np.sum(x * ref), rtol=tol * 10)
+        assert np.isclose(mg._apply(*st, x, out, True)[0], np.sum(x * ref), rtol=tol * 10)  # the CG steps' x·Ax
 
 
 @pytest.mark.parametrize("H, W", [(3, 2), (3, 5), (4, 1), (6, 2), (12, 7)])
@@ -342,7 +342,8 @@ def test_restriction_after_a_sweep_equals_the_restricted_residual(W):
     y0, y1 = np.empty(C.shape[1]), np.empty(C.shape[1])
     mg.relax_strips(C, S, E, SE, NE, cp, inv, f, b, x, False, y0, y1)
     res = np.empty_like(b)
-    mg.residual(C, S, E, SE, NE, b, x, res)
+    mg.apply_operator(C, S, E, SE, NE, x, res)
+    res = b - res
     full = np.empty(((W + 1) // 2, C.shape[1]))
     mg._restrict(res, pw, pe, full)
     cheap = np.empty_like(full)
@@ -350,13 +351,13 @@ def test_restriction_after_a_sweep_equals_the_restricted_residual(W):
     assert np.allclose(cheap, full, rtol=0, atol=1e-12 * np.abs(full).max())
 
 
-@pytest.mark.parametrize("kind, seed", [("backward", 11), ("forward", 12), ("wave", 13)])
+@pytest.mark.parametrize("kind, seed", [("backward", 11), ("wave", 13)])
 @pytest.mark.parametrize("W, add", [(10, True), (11, True), (10, False), (11, False), (1, False), (2, True),
                                     (3, False), (5, True)])
 def test_sweep_with_just_in_time_prolongation(W, add, kind, seed):
-    # relax_strips_corrected (backward), relax_strips_corrected_forward and relax_strips_wave
-    # (forward, substitutions overlapped with eliminations) must equal the plain sequence:
-    # x (+)= P xc, then the sweep in that direction.
+    # relax_strips_corrected (backward) and relax_strips_wave (forward, substitutions
+    # overlapped with eliminations) must equal the plain sequence: x (+)= P xc, then the
+    # sweep in that direction.
     from russ_sim.sensors import _confidence_mg as mg
 
     backward = kind == "backward"
@@ -375,8 +376,6 @@ def test_sweep_with_just_in_time_prolongation(W, add, kind, seed):
     x = x0.copy() if add else np.full(C.shape, np.nan)  # without add, x need not be set
     if backward:
         mg.relax_strips_corrected(C, S, E, SE, NE, cp, inv, f, b, x, xc, pw, pe, add, y0, y1)
-    elif kind == "forward":
-        mg.relax_strips_corrected_forward(C, S, E, SE, NE, cp, inv, f, b, x, xc, add, y0, y1)
     else:
         mg.relax_strips_wave(C, S, E, SE, NE, cp, inv, f, b, x, xc, add, y0, y1)
     assert np.allclose(x, ref, rtol=1e-12, atol=1e-12)

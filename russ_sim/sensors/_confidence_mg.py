@@ -534,28 +534,6 @@ def relax_strips_corrected(C, S, E, SE, NE, cp, inv, f, b, x, xc, pw, pe, add, y
             _relax_column(C, S, E, SE, NE, cp, inv, b, x, c, y0)
 
 
-@njit(cache=True)
-def relax_strips_corrected_forward(C, S, E, SE, NE, cp, inv, f, b, x, xc, add, y0, y1):
-    """The FORWARD strip sweep after the coarse correction x (+)= P xc, without the
-    prolongation pass: in forward order a block's left neighbour (odd) is already
-    relaxed, so the only corrected values ever read are those of its right neighbour,
-    an even column, i.e. a coarse point, where P is the identity: one column copy per
-    block and no interpolation weights. add: x holds a pre-smoothed iterate (x += P xc);
-    otherwise x was 0 (x = P xc) and need not be set. The cycles use relax_strips_wave,
-    the same sweep with the strips' recurrences overlapped; this one is its plain form."""
-    m, n = C.shape
-    nb = (m + 1) // 2
-    for j in range(nb):
-        c = 2 * j
-        if c + 2 < m:
-            for r in range(n):
-                x[c + 2, r] = x[c + 2, r] + xc[j + 1, r] if add else xc[j + 1, r]
-        if c + 1 < m:
-            _relax_strip(C, S, E, SE, NE, f, b, x, c, y0, y1)
-        else:
-            _relax_column(C, S, E, SE, NE, cp, inv, b, x, c, y0)
-
-
 @njit(cache=True, fastmath={"contract"})  # fused multiply-adds
 def _strip_rhs(C, S, E, SE, NE, f, b, x, c, t0, t1, right):
     """t = Dp⁻¹ s for strip (c, c+1), s = b plus the right neighbour's coupling (if
@@ -726,9 +704,15 @@ def _substitute_and_eliminate(E, SE, NE, f, x, yp0, yp1, yq0, yq1, c, n):
 
 @njit(cache=True)
 def relax_strips_wave(C, S, E, SE, NE, cp, inv, f, b, x, xc, add, y0, y1):
-    """relax_strips_corrected_forward with each strip's back substitution overlapped with
-    the next strip's elimination (_substitute_and_eliminate): the same block Gauss–Seidel
-    sweep, to rounding, in 0.89–0.95× the time on a twin frame's levels 0–3 (measured; the
+    """The FORWARD strip sweep after the coarse correction x (+)= P xc, without the
+    prolongation pass: in forward order a block's left neighbour (odd) is already relaxed,
+    so the only corrected values ever read are those of its right neighbour, an even
+    column, i.e. a coarse point, where P is the identity: one column copy per block and no
+    interpolation weights. add: x holds a pre-smoothed iterate (x += P xc); otherwise x
+    was 0 (x = P xc) and need not be set. Each strip's back substitution is overlapped with
+    the next strip's elimination (_substitute_and_eliminate): block Gauss–Seidel as
+    relax_strips does it, to rounding, in 0.89–0.95× the time of the same sweep without
+    the overlap on a twin frame's levels 0–3 (measured; the
     sweep is as much bound by its loads as by its recurrences). y0, y1: scratch of at
     least 2n (two strips' vectors)."""
     m, n = C.shape
@@ -916,22 +900,6 @@ def residual_fine(S, E, SE, NE, G, b, x, out):
 def apply_operator(C, S, E, SE, NE, x, out):
     """out = A x for the 9-point stencil."""
     _apply(C, S, E, SE, NE, x, out, False)
-
-
-@njit(cache=True)
-def apply_operator_dot(C, S, E, SE, NE, x, out):
-    """out = A x and returns x·out (one pass, for conjugate gradients)."""
-    return _apply(C, S, E, SE, NE, x, out, True)[0]
-
-
-@njit(cache=True)
-def residual(C, S, E, SE, NE, b, x, out):
-    """out = b − A x."""
-    apply_operator(C, S, E, SE, NE, x, out)
-    m, n = C.shape
-    for c in range(m):
-        for r in range(n):
-            out[c, r] = b[c, r] - out[c, r]
 
 
 @njit(cache=True, error_model="numpy")  # no zero-division checks in the loop

@@ -130,12 +130,7 @@ def confidence_map(
             x0 = np.ascontiguousarray(initial[1:-1])
         x, _ = _solve_fast_image(a, alpha, beta, gamma, tol, x0)
     out = np.empty((H, W), dtype=np.float32)
-    if x.T.flags.c_contiguous:  # the fast path's (columns × rows) array: one compiled pass
-        _map_into(x.T, out)
-        return out
-    out[0] = 1.0
-    out[-1] = 0.0
-    out[1:-1] = np.clip(x, 0.0, 1.0)
+    _map_into(x.T, out)  # the fast path's x is the transpose of its (columns × rows) array
     return out
 
 
@@ -250,7 +245,8 @@ def _compiled_image(a: np.ndarray) -> np.ndarray:
 def _pcg(ws: mg.Workspace, tol: float, x0: np.ndarray | None, k_levels: tuple | None = None) -> tuple[np.ndarray, int]:
     """Flexible CG on the workspace's fine stencil, preconditioned by one K-cycle and the
     cluster corrections per iteration (see mg.Hierarchy.k_cycle_into, correct_clusters).
-    Returns x (rows × columns, a new array) and the iteration count (−1: not converged).
+    Returns x (rows × columns: the transpose of the workspace's iterate, valid until the
+    next solve of this shape) and the iteration count (−1: not converged).
     The convergence test comes right after the update, so no cycle is spent on a
     preconditioned residual that would not be used."""
     k_levels = mg.K_LEVELS if k_levels is None else k_levels
@@ -261,13 +257,11 @@ def _pcg(ws: mg.Workspace, tol: float, x0: np.ndarray | None, k_levels: tuple | 
     x = ws.x  # valid until the next solve on this workspace (confidence_map copies it out)
     if x0 is None:
         x[:] = 0.0
-    else:
+        r[:] = b
+    else:  # the cycle has no pre-smoothing: take the start's rough error off first
         x[:] = x0.T
-    if x0 is not None:  # the cycle has no pre-smoothing: take the start's rough error off first
         hierarchy.smooth(b, x)
         mg.residual_fine(S, E, SE, NE, ws.ground, b, x, r)
-    else:
-        r[:] = b
     stop = tol * tol * _dot(b, b)
     if _dot(r, r) <= stop:
         return x.T, 0
