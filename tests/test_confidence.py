@@ -298,6 +298,40 @@ def test_k_cycle_step_is_the_energy_optimal_combination():
     assert abs(np.sum(res * d)) < 1e-10 * scale * np.linalg.norm(d)
 
 
+@pytest.mark.parametrize("W", [40, 41, 38])
+def test_k_steps_from_the_sweep_bookkeeping_are_the_operator_ones(W):
+    # The K-cycle's inner steps take A c and A d from the residual the last forward strip
+    # sweep leaves (b − A c on odd columns only), not from the 9-point operator: on a
+    # float64 hierarchy that must match the operator to rounding, and the step must stay
+    # the energy-optimal combination (residual orthogonal to c and d).
+    from russ_sim.sensors import _confidence_mg as mg
+
+    C, S, E, SE, NE, _ = _random_stencil(30, W, seed=W)
+    h = mg.Hierarchy(C, S, E, SE, NE, workspace=mg.Workspace(*C.shape, np.float64))
+    L, ws = h.ws.lists, h.ws
+    k = 1
+    assert len(h.levels) >= k + 3
+    lists = [L[q] for q in ("C", "S", "E", "SE", "NE", "cp", "inv", "f", "pw", "pe", "b", "x")]
+    Ck, Sk, Ek, SEk, NEk = h.levels[k]
+    b = np.random.default_rng(W).normal(size=Ck.shape)
+    c, d, rho_c, rho_d, rt, x, Ac, Ad = (np.zeros_like(b) for _ in range(8))
+    mg._v_cycle(*lists, k, b, c, ws.y0, ws.y1, False)
+    mg.apply_operator(Ck, Sk, Ek, SEk, NEk, c, Ac)
+    rho1, a1 = mg._k_combine_swept(Ek, SEk, NEk, b, c, L["x"][k + 1], rho_c, rt)
+    scale = np.linalg.norm(b) * np.linalg.norm(c)
+    assert abs(rho1 - np.sum(c * Ac)) < 1e-10 * scale and abs(a1 - np.sum(c * b)) < 1e-10 * scale
+    odd = np.arange(1, Ck.shape[0] - 1, 2)
+    assert np.abs((b - Ac)[odd] - rho_c[odd]).max() < 1e-10 * np.abs(b).max()
+    assert np.abs(rt - (b - a1 / rho1 * Ac)).max() < 1e-9 * np.abs(b).max()
+    mg._v_cycle(*lists, k, rt, d, ws.y0, ws.y1, False)
+    mg._k_finish_swept(Ek, SEk, NEk, b, c, d, L["x"][k + 1], rho_c, rho_d, rt, rho1, a1, x)
+    mg.apply_operator(Ck, Sk, Ek, SEk, NEk, x, Ad)
+    res = b - Ad
+    assert abs(np.sum(res * c)) < 1e-9 * np.linalg.norm(b) * np.linalg.norm(c)
+    assert abs(np.sum(res * d)) < 1e-9 * np.linalg.norm(b) * np.linalg.norm(d)
+    assert np.linalg.norm(res) < np.linalg.norm(b)
+
+
 @pytest.mark.parametrize("W, pre", [(40, False), (40, True), (33, False)])
 def test_compiled_k_cycle_is_the_recursive_one_bit_for_bit(W, pre):
     # k12_cycle (the fast path's K-cycle on levels 1 and 2 in one compiled call) against

@@ -1218,14 +1218,111 @@ def _k_finish(C, S, E, SE, NE, c, v, d, w, rt, rho1, a1, x):
             x[i, j] = t1 * c[i, j] + t2 * d[i, j]
 
 
+@njit(cache=True, fastmath={"reassoc", "contract"}, inline="always")
+def _swept_column(E, SE, NE, x, xc, rho, c, n):
+    """rho[c] = the residual b − A x that the forward strip sweep after the coarse
+    correction xc left on odd column c (see _restrict_after_sweep): its strip was solved
+    with column c + 1 (a coarse point) at xc, so it is the coupling to that column's
+    change since. Returns rho[c]·x[c]."""
+    Ec = E[c]
+    SEc = SE[c]
+    NEc = NE[c]
+    xr = x[c + 1]
+    cr = xc[(c + 1) // 2]
+    out = rho[c]
+    xo = x[c]
+    if n == 1:
+        out[0] = Ec[0] * (xr[0] - cr[0])
+        return out[0] * xo[0]
+    out[0] = Ec[0] * (xr[0] - cr[0]) + SEc[0] * (xr[1] - cr[1])
+    out[n - 1] = Ec[n - 1] * (xr[n - 1] - cr[n - 1]) + NEc[n - 1] * (xr[n - 2] - cr[n - 2])
+    for r in range(1, n - 1):
+        out[r] = Ec[r] * (xr[r] - cr[r]) + SEc[r] * (xr[r + 1] - cr[r + 1]) + NEc[r] * (xr[r - 1] - cr[r - 1])
+    s = 0.0
+    for r in range(n):
+        s += out[r] * xo[r]
+    return s
+
+
+@njit(cache=True, fastmath={"reassoc", "contract"})  # the dots are reductions: reassoc lets them vectorise
+def _k_combine_swept(E, SE, NE, b, c, xc, rho, rt):
+    """_k_combine for c the output of a V(0,1) cycle whose last operation was the forward
+    strip sweep after the coarse correction xc: A c = b − ρ, with the residual ρ taken
+    from the sweep's bookkeeping (_swept_column, on odd columns only) instead of the
+    9-point operator. rho: (m, n) scratch, rows of odd columns written (= v of
+    _k_combine: A c = b − rho there, b on even columns)."""
+    m, n = b.shape
+    cb = 0.0
+    crho = 0.0
+    for col in range(m):
+        bc = b[col]
+        cc = c[col]
+        for r in range(n):
+            cb += cc[r] * bc[r]
+        if col % 2 == 1 and col + 1 < m:
+            crho += _swept_column(E, SE, NE, c, xc, rho, col, n)
+    rho1 = cb - crho
+    t = cb / rho1
+    for col in range(m):
+        bc = b[col]
+        out = rt[col]
+        if col % 2 == 1 and col + 1 < m:
+            rc = rho[col]
+            for r in range(n):
+                out[r] = (1.0 - t) * bc[r] + t * rc[r]
+        else:
+            for r in range(n):
+                out[r] = (1.0 - t) * bc[r]
+    return rho1, cb
+
+
+@njit(cache=True, fastmath={"reassoc", "contract"})
+def _k_finish_swept(E, SE, NE, b, c, d, xc, rho_c, rho_d, rt, rho1, a1, x):
+    """_k_finish with A d = rt − ρ_d and A c = b − ρ_c from the sweeps' bookkeeping (as
+    _k_combine_swept; d the cycle of rt, its last coarse correction xc)."""
+    m, n = b.shape
+    a2 = 0.0
+    db = 0.0
+    drc = 0.0
+    drd = 0.0
+    for col in range(m):
+        dc = d[col]
+        bc = b[col]
+        tc = rt[col]
+        for r in range(n):
+            a2 += dc[r] * tc[r]
+            db += dc[r] * bc[r]
+        if col % 2 == 1 and col + 1 < m:
+            drd += _swept_column(E, SE, NE, d, xc, rho_d, col, n)
+            rc = rho_c[col]
+            for r in range(n):
+                drc += dc[r] * rc[r]
+    beta = a2 - drd
+    gam = db - drc
+    rho2 = beta - gam * gam / rho1
+    if rho2 <= 1e-14 * beta:  # d adds nothing new: one step
+        t1, t2 = a1 / rho1, 0.0
+    else:
+        t1, t2 = a1 / rho1 - gam * a2 / (rho1 * rho2), a2 / rho2
+    for i in range(m):
+        for j in range(n):
+            x[i, j] = t1 * c[i, j] + t2 * d[i, j]
+
+
 @njit(cache=True)
 def _k_level1(Cs, Ss, Es, SEs, NEs, cps, invs, fs, pws, pes, bs, xs, c2, v2, d2, w2, rt2, b, x, y0, y1, pre):
     """The cycle from level 1 with two flexible CG steps on level 2 (b, x: level-1 vectors)."""
     _down(Cs[1], Ss[1], Es[1], SEs[1], NEs[1], cps[1], invs[1], fs[1], pws[1], pes[1], b, x, bs[2], y0, y1, pre)
     _v_cycle(Cs, Ss, Es, SEs, NEs, cps, invs, fs, pws, pes, bs, xs, 2, bs[2], c2, y0, y1, pre)
-    rho1, a1 = _k_combine(Cs[2], Ss[2], Es[2], SEs[2], NEs[2], bs[2], c2, v2, rt2)
+    if pre:
+        rho1, a1 = _k_combine(Cs[2], Ss[2], Es[2], SEs[2], NEs[2], bs[2], c2, v2, rt2)
+    else:
+        rho1, a1 = _k_combine_swept(Es[2], SEs[2], NEs[2], bs[2], c2, xs[3], v2, rt2)
     _v_cycle(Cs, Ss, Es, SEs, NEs, cps, invs, fs, pws, pes, bs, xs, 2, rt2, d2, y0, y1, pre)
-    _k_finish(Cs[2], Ss[2], Es[2], SEs[2], NEs[2], c2, v2, d2, w2, rt2, rho1, a1, xs[2])
+    if pre:
+        _k_finish(Cs[2], Ss[2], Es[2], SEs[2], NEs[2], c2, v2, d2, w2, rt2, rho1, a1, xs[2])
+    else:
+        _k_finish_swept(Es[2], SEs[2], NEs[2], bs[2], c2, d2, xs[3], v2, w2, rt2, rho1, a1, xs[2])
     _up(Cs[1], Ss[1], Es[1], SEs[1], NEs[1], cps[1], invs[1], fs[1], pws[1], pes[1], b, x, xs[2], y0, y1, pre)
 
 
@@ -1238,9 +1335,15 @@ def k12_cycle(Cs, Ss, Es, SEs, NEs, cps, invs, fs, pws, pes, bs, xs, c1, v1, d1,
     needs at least four levels."""
     _down(Cs[0], Ss[0], Es[0], SEs[0], NEs[0], cps[0], invs[0], fs[0], pws[0], pes[0], b0, x0, bs[1], y0, y1, pre)
     _k_level1(Cs, Ss, Es, SEs, NEs, cps, invs, fs, pws, pes, bs, xs, c2, v2, d2, w2, rt2, bs[1], c1, y0, y1, pre)
-    rho1, a1 = _k_combine(Cs[1], Ss[1], Es[1], SEs[1], NEs[1], bs[1], c1, v1, rt1)
+    if pre:
+        rho1, a1 = _k_combine(Cs[1], Ss[1], Es[1], SEs[1], NEs[1], bs[1], c1, v1, rt1)
+    else:
+        rho1, a1 = _k_combine_swept(Es[1], SEs[1], NEs[1], bs[1], c1, xs[2], v1, rt1)
     _k_level1(Cs, Ss, Es, SEs, NEs, cps, invs, fs, pws, pes, bs, xs, c2, v2, d2, w2, rt2, rt1, d1, y0, y1, pre)
-    _k_finish(Cs[1], Ss[1], Es[1], SEs[1], NEs[1], c1, v1, d1, w1, rt1, rho1, a1, xs[1])
+    if pre:
+        _k_finish(Cs[1], Ss[1], Es[1], SEs[1], NEs[1], c1, v1, d1, w1, rt1, rho1, a1, xs[1])
+    else:
+        _k_finish_swept(Es[1], SEs[1], NEs[1], bs[1], c1, d1, xs[2], v1, w1, rt1, rho1, a1, xs[1])
     _up(Cs[0], Ss[0], Es[0], SEs[0], NEs[0], cps[0], invs[0], fs[0], pws[0], pes[0], b0, x0, xs[1], y0, y1, pre)
 
 
@@ -1680,10 +1783,17 @@ class Hierarchy:
         if k + 1 in k_levels:  # two flexible CG steps on level k + 1
             c, v, d, w, rt = ws.kscratch(k + 1)
             stencil = (L["C"][k + 1], L["S"][k + 1], L["E"][k + 1], L["SE"][k + 1], L["NE"][k + 1])
+            swept = not pre and k + 2 < len(self.levels)  # level k + 1's cycle ends with a strip sweep
             self._cycle(k + 1, bc, c, k_levels, pre)
-            rho1, a1 = _k_combine(*stencil, bc, c, v, rt)
+            if swept:
+                rho1, a1 = _k_combine_swept(*stencil[2:], bc, c, L["x"][k + 2], v, rt)
+            else:
+                rho1, a1 = _k_combine(*stencil, bc, c, v, rt)
             self._cycle(k + 1, rt, d, k_levels, pre)
-            _k_finish(*stencil, c, v, d, w, rt, rho1, a1, xc)
+            if swept:
+                _k_finish_swept(*stencil[2:], bc, c, d, L["x"][k + 2], v, w, rt, rho1, a1, xc)
+            else:
+                _k_finish(*stencil, c, v, d, w, rt, rho1, a1, xc)
         else:
             self._cycle(k + 1, bc, xc, k_levels, pre)
         _up(*lv, b, x, xc, ws.y0, ws.y1, pre)
