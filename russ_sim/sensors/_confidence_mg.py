@@ -1403,14 +1403,20 @@ def cluster_setup(C, S, E, SE, NE, t0, t1, max_size, run, start, ibuf, par0, par
     edge costs a union only where it joins a new pair of runs: the consecutive edges
     between two columns mostly join the same pair. The weights are speckle, so branches
     on them mispredict half the time (measured: ~5 ns a node): the runs and the list of
-    new pairs are formed without branches, the unions only are branched on."""
+    new pairs are formed without branches (the new-pair flags in a vectorised pass: t0,
+    t1 in the weights' dtype, or the comparisons convert), the unions only are branched
+    on. The unions are Rem's with splicing (Patwary, Blair & Manne, SEA 2010): most
+    pairs are already in one set and stop at the first step. Measured on twin frames,
+    against path halving and a flag loop with carried state: 3.5 → ~2 ms."""
     m, n = C.shape
     N = m * n
     R = 0
+    flag = ibuf[2 * n:3 * n]
     for c in range(m):  # the runs; length[k]: run k's first node, for now
         base = c * n
+        Sc = S[c]
         for r in range(n):
-            s = np.int32(r == 0) | np.int32(S[c, r - 1 if r > 0 else 0] < t0)
+            s = np.int32(r == 0) | np.int32(Sc[r - 1 if r > 0 else 0] < t0)
             start[base + r] = s
             length[R] = base + r
             R += s
@@ -1421,62 +1427,81 @@ def cluster_setup(C, S, E, SE, NE, t0, t1, max_size, run, start, ibuf, par0, par
         par1[k] = k
     for c in range(m):
         base = c * n
+        Sc = S[c]
         q = 0  # level-1 links between the runs of this column: [t1, t0)
         for r in range(1, n):
             ibuf[q] = run[base + r]
-            q += start[base + r] & np.int32(S[c, r - 1] >= t1)
+            q += start[base + r] & np.int32(Sc[r - 1] >= t1)
         for k in range(q):
-                x = ibuf[k] - 1
-                y = ibuf[k]
-                while par1[x] != x:  # union (root: the smaller index), written out: see above
-                    par1[x] = par1[par1[x]]
-                    x = par1[x]
-                while par1[y] != y:
-                    par1[y] = par1[par1[y]]
-                    y = par1[y]
-                if x < y:
-                    par1[y] = x
-                elif y < x:
-                    par1[x] = y
+            x = ibuf[k] - 1
+            y = ibuf[k]
+            while par1[x] != par1[y]:  # union (Rem's, with splicing), written out: see above
+                if par1[x] > par1[y]:
+                    if x == par1[x]:
+                        par1[x] = par1[y]
+                        break
+                    z = par1[x]
+                    par1[x] = par1[y]
+                    x = z
+                else:
+                    if y == par1[y]:
+                        par1[y] = par1[x]
+                        break
+                    z = par1[y]
+                    par1[y] = par1[x]
+                    y = z
         if c == 0:
             continue
         prev = base - n
+        sp = start[prev:base]
+        sc = start[base:base + n]
+        rp = run[prev:base]
+        rc = run[base:base + n]
         for d in range(3):  # the edges from column c − 1: right, down-right, up-right
-            W = E if d == 0 else SE if d == 1 else NE
+            Wc = E[c - 1] if d == 0 else SE[c - 1] if d == 1 else NE[c - 1]
             dr = 0 if d == 0 else 1 if d == 1 else -1
+            lo = 1 if dr < 0 else 0
+            hi = n - 1 if dr > 0 else n
+            # a new pair: a strong edge after a weak one, or a run starting in either
+            # column; bit 0: level 0, bit 1: level 1 (bitwise, not `and` / `or`: those
+            # short-circuit, i.e. branch; a pass with no carried state: it vectorises)
+            w = Wc[lo]
+            flag[lo] = np.int32(w >= t0) | (np.int32(w >= t1) << 1)
+            for r in range(lo + 1, hi):
+                w = Wc[r]
+                wp = Wc[r - 1]
+                fresh = sp[r] | sc[r + dr]
+                flag[r] = ((np.int32(w >= t0) & (fresh | np.int32(wp < t0)))
+                           | ((np.int32(w >= t1) & (fresh | np.int32(wp < t1))) << 1))
             q0 = 0
             q1 = 0
-            s0p = 0
-            s1p = 0
-            for r in range(1 if dr < 0 else 0, n - 1 if dr > 0 else n):
-                # a new pair: a strong edge after a weak one, or a run starting in either
-                # column (bitwise, not `and` / `or`: those short-circuit, i.e. branch)
-                w = W[c - 1, r]
-                fresh = start[prev + r] | start[base + r + dr]
-                s0 = np.int32(w >= t0)
-                s1 = np.int32(w >= t1)
+            for r in range(lo, hi):
+                fl = flag[r]
                 ibuf[q0] = r
-                q0 += s0 & (fresh | (1 - s0p))
+                q0 += fl & 1
                 ibuf[n + q1] = r
-                q1 += s1 & (fresh | (1 - s1p))
-                s0p = s0
-                s1p = s1
+                q1 += fl >> 1
             for level in range(2):
                 par = par0 if level == 0 else par1
                 for k in range(q0 if level == 0 else q1):
                     r = ibuf[level * n + k]
-                    x = run[prev + r]
-                    y = run[base + r + dr]
-                    while par[x] != x:  # union (root: the smaller index), written out: see above
-                        par[x] = par[par[x]]
-                        x = par[x]
-                    while par[y] != y:
-                        par[y] = par[par[y]]
-                        y = par[y]
-                    if x < y:
-                        par[y] = x
-                    elif y < x:
-                        par[x] = y
+                    x = rp[r]
+                    y = rc[r + dr]
+                    while par[x] != par[y]:  # union (Rem's, with splicing), written out: see above
+                        if par[x] > par[y]:
+                            if x == par[x]:
+                                par[x] = par[y]
+                                break
+                            z = par[x]
+                            par[x] = par[y]
+                            x = z
+                        else:
+                            if y == par[y]:
+                                par[y] = par[x]
+                                break
+                            z = par[y]
+                            par[y] = par[x]
+                            y = z
     n0 = _label_sets(par0, length, size, lab_run, R, max_size)
     for i in range(N):
         lab0[i] = lab_run[run[i]]
@@ -1718,7 +1743,8 @@ class Hierarchy:
     def setup_clusters(self, max_size: int = CLUSTER_MAX_SIZE) -> tuple[int, int]:
         """The clusters of the finest level (cluster_setup) and their node lists."""
         ws = self.ws
-        ws.n_clusters = cluster_setup(*self.levels[0], CLUSTER_THRESHOLDS[0], CLUSTER_THRESHOLDS[1], max_size,
+        t0, t1 = (self.levels[0][0].dtype.type(t) for t in CLUSTER_THRESHOLDS)  # compared in the weights' dtype
+        ws.n_clusters = cluster_setup(*self.levels[0], t0, t1, max_size,
                                       ws.run, ws.start, ws.ibuf, ws.par0, ws.par1, ws.length, ws.size, ws.lab_run,
                                       ws.lab0, ws.lab1, ws.invd0, ws.invd1, ws.g0, ws.parent0, ws.first, ws.rows,
                                       ws.m0, ws.m1)
