@@ -40,9 +40,12 @@ below (Dendy's black-box idea, coarsened in x only) is O(N) in setup and cycle.
     and cycle vectors) is float32; the cycles stream these arrays, so halving them gives
     0.93× the time per frame (measured interleaved against float64 on 13 frames), with
     the same iteration counts and the same error against the exact map to 1e-4. The
-    outer CG's vectors are float64, and its operator is the finest float32 stencil in
-    Laplacian form (apply_fine: no rounded diagonal, which in an earlier float32 outer
-    operator had left an error of mean 0.014 / max 0.127).
+    outer CG's operator is the finest float32 stencil in Laplacian form (apply_fine: no
+    rounded diagonal, which in an earlier float32 outer operator had left an error of
+    mean 0.014 / max 0.127), with its sums in float64. Its vectors are float32 at the
+    map's tolerances (Workspace.outer; measured on the 84 frames: the same worst mean
+    and max error to 1e-4 as float64 vectors, at 0.92x the time per frame) and float64
+    below 1e-6, where float32's rounding (~1e-7 of the residual) would stall CG.
 
 Measured on 84 twin B-mode frames (550×375; probe pressed at random points along and
 across the arm, 1–8 N, tilted up to ±0.25 rad, i.e. partly uncoupled with shadows),
@@ -1697,7 +1700,7 @@ class Workspace:
         self.scratch = np.empty((5, m, n + 2), np.float32)
         self._kscratch = {}  # level: the K-cycle's five vectors there (allocated on first use)
         self.rhs = np.empty((m, n))
-        self.x = np.empty((m, n))  # the outer iterate
+        self._outer = {}  # dtype: the outer iteration's vectors (allocated on first use)
         N = m * n
         self.run, self.start, self.par0, self.par1, self.length, self.size, self.lab_run, self.lab0, self.lab1 = (
             np.empty(N, np.int32) for _ in range(9))
@@ -1708,7 +1711,13 @@ class Workspace:
         self.n_clusters = (0, 0)
         self.first = np.empty(m + 1, np.int32)  # the clusters' nodes (cluster_members)
         self.rows, self.m0, self.m1 = (np.empty(N, np.int32) for _ in range(3))
-        self.cg = tuple(np.empty((m, n)) for _ in range(4))  # r, z, p, Ap of conjugate gradients
+
+    def outer(self, dtype) -> tuple:
+        """The outer iteration's vectors r, z, p, Ap and the iterate x, in `dtype`."""
+        dtype = np.dtype(dtype)
+        if dtype not in self._outer:
+            self._outer[dtype] = tuple(np.empty(self.shape, dtype) for _ in range(5))
+        return self._outer[dtype]
 
     def kscratch(self, k: int) -> tuple:
         if k not in self._kscratch:

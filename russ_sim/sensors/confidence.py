@@ -52,7 +52,8 @@ EPSILON = 1e-5  # added to every weight (reference code: 10e-6)
 MAX_ITERATIONS = 200
 TOL = 1e-5  # default stopping residual of "fast", chosen on the error vs "exact" (see above)
 SYMMETRIC_BELOW = 1e-6  # tighter tolerances: V(1,1) cycles (better asymptotic rate, see _confidence_mg)
-HIERARCHY_DTYPE = np.float32  # the preconditioner's arrays (memory-bound cycles); the outer CG is float64
+HIERARCHY_DTYPE = np.float32  # the preconditioner's arrays (memory-bound cycles)
+OUTER_DTYPE = np.float32  # the outer CG's vectors at tol ≥ SYMMETRIC_BELOW (float64 below: see _confidence_mg)
 METHODS = ("fast", "exact")
 
 
@@ -253,8 +254,7 @@ def _pcg(ws: mg.Workspace, tol: float, x0: np.ndarray | None, k_levels: tuple | 
     C, S, E, SE, NE, b = ws.fine()
     pre = tol < SYMMETRIC_BELOW
     hierarchy = mg.Hierarchy(C, S, E, SE, NE, workspace=ws, clusters=not pre)
-    r, z, p, Ap = ws.cg
-    x = ws.x  # valid until the next solve on this workspace (confidence_map copies it out)
+    r, z, p, Ap, x = ws.outer(np.float64 if pre else OUTER_DTYPE)  # x: valid until the next solve here
     if x0 is None:
         x[:] = 0.0
         r[:] = b
