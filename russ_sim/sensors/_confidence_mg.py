@@ -270,22 +270,28 @@ def strip_factor_into(C, S, E, SE, NE, f):
     instead of four. A pair of strips per pass, written out with separate variables: each
     recurrence (a division per row) is latency-bound, and the two chains overlap only if
     no value is selected between them (measured: a select per row between the strips'
-    G, or a helper inlined by numba, made the pass 2.6x slower)."""
+    G, or a helper inlined by numba, made the pass 2.6x slower). The constants are
+    float32, so on float32 arrays (the fast path) the recurrences run in float32: 0.58x
+    the time of float64 arithmetic, factors within 1.4e-3 of it, and the same iterations
+    and worst errors on 84 twin frames (measured); on float64 arrays numba unifies them
+    to float64."""
     m, n = C.shape
     nb = m // 2
+    one = np.float32(1.0)
+    zero = np.float32(0.0)
     for j0 in range(0, nb, 2):
         ja = j0  # LU
         jb = j0 + 1  # UL (if it exists)
         two = jb < nb
-        ga00 = ga01 = ga10 = ga11 = 0.0  # G of the row before, strip ja …
-        gb00 = gb01 = gb10 = gb11 = 0.0  # … and strip jb
+        ga00 = ga01 = ga10 = ga11 = zero  # G of the row before, strip ja …
+        gb00 = gb01 = gb10 = gb11 = zero  # … and strip jb
         for t in range(n):
             ra = t
             ca = 2 * ja
             d00 = C[ca, ra]
             d01 = -E[ca, ra]
             d11 = C[ca + 1, ra]
-            l00 = l01 = l10 = l11 = 0.0
+            l00 = l01 = l10 = l11 = zero
             if t > 0:
                 l00 = -S[ca, ra - 1]
                 l01 = -NE[ca, ra]
@@ -294,7 +300,7 @@ def strip_factor_into(C, S, E, SE, NE, f):
                 d00 -= l00 * ga00 + l01 * ga10
                 d01 -= l00 * ga01 + l01 * ga11
                 d11 -= l10 * ga01 + l11 * ga11
-            inv_det = 1.0 / (d00 * d11 - d01 * d01)
+            inv_det = one / (d00 * d11 - d01 * d01)
             a00 = d11 * inv_det
             a01 = -d01 * inv_det
             a11 = d00 * inv_det
@@ -305,7 +311,7 @@ def strip_factor_into(C, S, E, SE, NE, f):
             f[ja, 4, ra] = -(a00 * l01 + a01 * l11)
             f[ja, 5, ra] = -(a01 * l00 + a11 * l10)
             f[ja, 6, ra] = -(a01 * l01 + a11 * l11)
-            ga00 = ga01 = ga10 = ga11 = 0.0
+            ga00 = ga01 = ga10 = ga11 = zero
             if t < n - 1:
                 u00 = -S[ca, ra]
                 u01 = -SE[ca, ra]
@@ -326,7 +332,7 @@ def strip_factor_into(C, S, E, SE, NE, f):
             d00 = C[cb, rb]
             d01 = -E[cb, rb]
             d11 = C[cb + 1, rb]
-            l00 = l01 = l10 = l11 = 0.0
+            l00 = l01 = l10 = l11 = zero
             if t > 0:
                 l00 = -S[cb, rb]
                 l01 = -SE[cb, rb]
@@ -335,7 +341,7 @@ def strip_factor_into(C, S, E, SE, NE, f):
                 d00 -= l00 * gb00 + l01 * gb10
                 d01 -= l00 * gb01 + l01 * gb11
                 d11 -= l10 * gb01 + l11 * gb11
-            inv_det = 1.0 / (d00 * d11 - d01 * d01)
+            inv_det = one / (d00 * d11 - d01 * d01)
             a00 = d11 * inv_det
             a01 = -d01 * inv_det
             a11 = d00 * inv_det
@@ -346,7 +352,7 @@ def strip_factor_into(C, S, E, SE, NE, f):
             f[jb, 4, rb] = -(a00 * l01 + a01 * l11)
             f[jb, 5, rb] = -(a01 * l00 + a11 * l10)
             f[jb, 6, rb] = -(a01 * l01 + a11 * l11)
-            gb00 = gb01 = gb10 = gb11 = 0.0
+            gb00 = gb01 = gb10 = gb11 = zero
             if t < n - 1:
                 u00 = -S[cb, rb - 1]
                 u01 = -NE[cb, rb]
@@ -916,10 +922,13 @@ def interpolation_weights_into(C, S, E, SE, NE, pw, pe):
     ratio of its own tiny horizontal links (a pointwise ratio made coarse basis functions
     rough along the column and stalled the V-cycle at a factor 0.95 on speckle). The chain
     is solved without its seed links (Neumann ends) so that pw + pe = 1 and a smooth error
-    is interpolated exactly next to the seeded rows too.
+    is interpolated exactly next to the seeded rows too. In the arrays' dtype (float32
+    constants: as strip_factor_into; the same iterations on 84 twin frames).
     """
     m, n = C.shape
-    cp = np.empty((2, n))
+    cp = np.empty((2, n), C.dtype)
+    one = np.float32(1.0)
+    zero = np.float32(0.0)
     for i in range(0, m, 2):
         for r in range(n):
             pw[i, r] = 1.0
@@ -931,7 +940,7 @@ def interpolation_weights_into(C, S, E, SE, NE, pw, pe):
                 west += SE[i - 1, r - 1]
             if r < n - 1:
                 west += NE[i - 1, r + 1]
-            east = 0.0
+            east = zero
             if i < m - 1:
                 east = E[i, r] + SE[i, r] + NE[i, r]
             pw[i, r] = west
@@ -942,12 +951,12 @@ def interpolation_weights_into(C, S, E, SE, NE, pw, pe):
     for ia in range(1, m, 4):
         ib = ia + 2
         two = ib < m
-        cpa = pwa = pea = 0.0  # the previous row's cp, pw, pe: column ia …
-        cpb = pwb = peb = 0.0  # … and column ib
+        cpa = pwa = pea = zero  # the previous row's cp, pw, pe: column ia …
+        cpb = pwb = peb = zero  # … and column ib
         for r in range(n):
-            s_up = S[ia, r - 1] if r > 0 else 0.0
+            s_up = S[ia, r - 1] if r > 0 else zero
             d = pw[ia, r] + pe[ia, r] + S[ia, r] + s_up + s_up * cpa
-            inv = 1.0 / d
+            inv = one / d
             pwa = (pw[ia, r] + s_up * pwa) * inv
             pea = (pe[ia, r] + s_up * pea) * inv
             pw[ia, r] = pwa
@@ -955,9 +964,9 @@ def interpolation_weights_into(C, S, E, SE, NE, pw, pe):
             cpa = -S[ia, r] * inv
             cp[0, r] = cpa
             if two:
-                s_up = S[ib, r - 1] if r > 0 else 0.0
+                s_up = S[ib, r - 1] if r > 0 else zero
                 d = pw[ib, r] + pe[ib, r] + S[ib, r] + s_up + s_up * cpb
-                inv = 1.0 / d
+                inv = one / d
                 pwb = (pw[ib, r] + s_up * pwb) * inv
                 peb = (pe[ib, r] + s_up * peb) * inv
                 pw[ib, r] = pwb
