@@ -632,6 +632,7 @@ def _substitute_and_eliminate(E, SE, NE, f, x, yp0, yp1, yq0, yq1, c, n):
     eliminated in the opposite direction to Q (strip_factor_into), so both recurrences
     run the same way, two independent chains at once: Q at row r needs P's rows r−1 … r+1,
     i.e. P one row ahead. yq: Q's Dp⁻¹ s without the left coupling (_strip_rhs)."""
+    zero = np.float32(0.0)  # float32 arrays: float32 arithmetic (numba unifies it with float64 ones)
     fp = f[c // 2 - 1]
     fq = f[c // 2]
     g00 = fp[7]
@@ -655,11 +656,11 @@ def _substitute_and_eliminate(E, SE, NE, f, x, yp0, yp1, yq0, yq1, c, n):
         xp0[n - 1] = p0
         xp1[n - 1] = p1
         cur = p1  # column c−1 at row r
-        old = 0.0  # … at row r + 1
-        q0 = q1 = 0.0
+        old = zero  # … at row r + 1
+        q0 = q1 = zero
         for r in range(n - 1, -1, -1):
-            left = El[r] * cur + old * (NEl[r + 1] if r < n - 1 else 0.0)
-            new = 0.0
+            left = El[r] * cur + old * (NEl[r + 1] if r < n - 1 else zero)
+            new = zero
             if r > 0:  # P's row r − 1
                 p0, p1 = yp0[r - 1] - g00[r - 1] * p0 - g01[r - 1] * p1, yp1[r - 1] - g10[r - 1] * p0 - g11[r - 1] * p1
                 xp0[r - 1] = p0
@@ -685,11 +686,11 @@ def _substitute_and_eliminate(E, SE, NE, f, x, yp0, yp1, yq0, yq1, c, n):
         xp0[0] = p0
         xp1[0] = p1
         cur = p1  # column c−1 at row r
-        old = 0.0  # … at row r − 1
-        q0 = q1 = 0.0
+        old = zero  # … at row r − 1
+        q0 = q1 = zero
         for r in range(n):
-            left = El[r] * cur + old * (SEl[r - 1] if r > 0 else 0.0)
-            new = 0.0
+            left = El[r] * cur + old * (SEl[r - 1] if r > 0 else zero)
+            new = zero
             if r < n - 1:  # P's row r + 1
                 p0, p1 = yp0[r + 1] - g00[r + 1] * p0 - g01[r + 1] * p1, yp1[r + 1] - g10[r + 1] * p0 - g11[r + 1] * p1
                 xp0[r + 1] = p0
@@ -1703,7 +1704,7 @@ class Workspace:
         # the seed weights of the first and last rows: with them the outer iteration applies
         # the finest level's stencil (in the hierarchy's dtype) in Laplacian form, apply_fine
         self.ground = np.zeros((m, 2))
-        self.y0, self.y1 = np.empty(2 * n), np.empty(2 * n)  # two strips' vectors (relax_strips_wave)
+        self.y0, self.y1 = np.empty(2 * n, dtype), np.empty(2 * n, dtype)  # two strips' vectors (relax_strips_wave)
         # edge weights and the weighted image (image_stencil); float32: numpy's exp is twice
         # as fast there, and a weight's relative rounding (6e-8) is far below the map's accuracy
         self.scratch = np.empty((5, m, n + 2), np.float32)
