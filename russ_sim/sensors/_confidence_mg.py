@@ -42,8 +42,8 @@ below (Dendy's black-box idea, coarsened in x only) is O(N) in setup and cycle.
     the same iteration counts and the same error against the exact map to 1e-4. The
     outer CG's operator is the finest float32 stencil in Laplacian form (apply_fine: no
     rounded diagonal, which in an earlier float32 outer operator had left an error of
-    mean 0.014 / max 0.127), with its sums in float64. Its vectors are float32 at the
-    map's tolerances (Workspace.outer; measured on the 84 frames: the same worst mean
+    mean 0.014 / max 0.127); its dot products are summed in float64. Its vectors are
+    float32 at the map's tolerances (Workspace.outer; measured on the 84 frames: the same worst mean
     and max error to 1e-4 as float64 vectors, at 0.92x the time per frame) and float64
     below 1e-6, where float32's rounding (~1e-7 of the residual) would stall CG.
 
@@ -1025,10 +1025,13 @@ def galerkin_into(C, S, E, SE, NE, pw, pe, Cc, Sc, Ec, SEc, NEc):
       E_J  = p_e E_{2J} + p_w E_{2J+1} − p_w p_e C_{2J+1}
       SE_J = p_e⁺ SE_{2J} + p_w p_e⁺ S_{2J+1} + p_w SE_{2J+1}
       NE_J = p_e⁻ NE_{2J} + p_w p_e⁻ S⁻_{2J+1} + p_w NE_{2J+1}
+    In the arrays' dtype (float32 constants, as strip_factor_into: the same iterations on
+    the 84 frames).
     (⁺, ⁻: at row r ± 1; p_w, p_e: column 2J+1's weights; stored as positive weights,
     A = C − couplings)."""
     m, n = C.shape
     mc = (m + 1) // 2
+    two = np.float32(2.0)
     for J in range(mc):
         c = 2 * J
         Cc_ = Cc[J]
@@ -1054,7 +1057,7 @@ def galerkin_into(C, S, E, SE, NE, pw, pe, Cc, Sc, Ec, SEc, NEc):
             for r in range(n - 1):
                 Sc_[r] += a[r] * a[r + 1] * Sl[r] + a[r] * SEl[r] + a[r + 1] * NEl[r + 1]
             for r in range(n):
-                Cc_[r] += a[r] * (a[r] * Cl[r] - 2.0 * El[r])
+                Cc_[r] += a[r] * (a[r] * Cl[r] - two * El[r])
         if c + 1 < m:  # the odd column to the right: b = pw[c + 1] here, pe[c + 1] for J + 1
             b = pw[c + 1]
             e = pe[c + 1]
@@ -1072,7 +1075,7 @@ def galerkin_into(C, S, E, SE, NE, pw, pe, Cc, Sc, Ec, SEc, NEc):
             for r in range(1, n):
                 NEc_[r] = e[r - 1] * (NE0[r] + b[r] * Sr[r - 1]) + b[r] * NEr[r]
             for r in range(n):
-                Cc_[r] += b[r] * (b[r] * Cr[r] - 2.0 * E0[r])
+                Cc_[r] += b[r] * (b[r] * Cr[r] - two * E0[r])
                 Ec_[r] = e[r] * (E0[r] - b[r] * Cr[r]) + b[r] * Er[r]
         Sc_[n - 1] = 0.0
 

@@ -255,6 +255,7 @@ def _pcg(ws: mg.Workspace, tol: float, x0: np.ndarray | None, k_levels: tuple | 
     pre = tol < SYMMETRIC_BELOW
     hierarchy = mg.Hierarchy(C, S, E, SE, NE, workspace=ws, clusters=not pre)
     r, z, p, Ap, x = ws.outer(np.float64 if pre else OUTER_DTYPE)  # x: valid until the next solve here
+    scalar = x.dtype.type  # the updates' coefficients in the vectors' dtype: no conversions in their passes
     if x0 is None:
         x[:] = 0.0
         r[:] = b
@@ -271,7 +272,7 @@ def _pcg(ws: mg.Workspace, tol: float, x0: np.ndarray | None, k_levels: tuple | 
     iterations = 0
     while True:
         step = rz / mg.apply_fine(S, E, SE, NE, ws.ground, p, Ap)
-        rr = _cg_update(step, p, Ap, x, r)
+        rr = _cg_update(scalar(step), p, Ap, x, r)
         iterations += 1
         if rr <= stop:
             return x.T, iterations
@@ -282,7 +283,7 @@ def _pcg(ws: mg.Workspace, tol: float, x0: np.ndarray | None, k_levels: tuple | 
         hierarchy.k_cycle_into(r, z, k_levels, pre)
         rz_new, z_ap = hierarchy.correct_clusters(z, r, Ap)
         # flexible (Polak–Ribière) β = z·(r_new − r_old)/rz_old, r_old − r_new = step·Ap
-        _xpay(z, -step * z_ap / rz, p)  # p = z + β p
+        _xpay(z, scalar(-step * z_ap / rz), p)  # p = z + β p
         rz = rz_new
 
 
