@@ -1686,55 +1686,86 @@ def cluster_correct(E, SE, NE, z, xc, first, rows, m0, m1, invd0, invd1, g0, par
     return zu, zv
 
 
+class _Arena:
+    """Arrays carved from a few large buffers. numpy asks the kernel for transparent huge
+    pages on buffers of 4 MiB and more (madvise), so a workspace's ~50 MB sit on 2 MiB
+    pages instead of ~12,000 small ones, whose TLB misses the cycles' many streams
+    otherwise pay (measured below, Workspace)."""
+
+    CHUNK = 1 << 25  # bytes per buffer (32 MiB)
+
+    def __init__(self):
+        self._buf = None
+        self._used = 0
+
+    def take(self, shape, dtype, zero: bool = False) -> np.ndarray:
+        dtype = np.dtype(dtype)
+        size = int(np.prod(shape)) * dtype.itemsize
+        if self._buf is None or self._used + size > self._buf.size:
+            self._buf = np.empty(max(self.CHUNK, size), np.uint8)
+            self._used = 0
+        a = self._buf[self._used:self._used + size].view(dtype).reshape(shape)
+        self._used += -(-size // 64) * 64  # the next array on a cache line of its own
+        if zero:
+            a[...] = 0
+        return a
+
+
 class Workspace:
     """Every level's arrays for one fine-grid shape (m columns × n rows), allocated once:
-    fresh large arrays cost page faults on every frame (measured: several ms per frame)."""
+    fresh large arrays cost page faults on every frame (measured: several ms per frame).
+    All of them come from one arena of huge pages (_Arena)."""
 
     def __init__(self, m: int, n: int, dtype=np.float64):
         self.shape = (m, n)
         self.dtype = np.dtype(dtype)
+        self._arena = arena = _Arena()
         sizes = [m]
         while sizes[-1] > 1:
             sizes.append((sizes[-1] + 1) // 2)
         lists = {k: List() for k in ("C", "S", "E", "SE", "NE", "cp", "inv", "f", "pw", "pe", "b", "x")}
         for mk in sizes:
             for k in ("C", "S", "E", "SE", "NE", "pw", "pe", "b", "x"):
-                lists[k].append(np.zeros((mk, n), dtype))
-            lists["cp"].append(np.zeros(n, dtype))
-            lists["inv"].append(np.zeros(n, dtype))
-            lists["f"].append(np.zeros((max(mk // 2, 1), STRIP_RECORD, n), dtype))
+                lists[k].append(arena.take((mk, n), dtype, zero=True))
+            lists["cp"].append(arena.take(n, dtype, zero=True))
+            lists["inv"].append(arena.take(n, dtype, zero=True))
+            lists["f"].append(arena.take((max(mk // 2, 1), STRIP_RECORD, n), dtype, zero=True))
         self.lists = lists
         # the seed weights of the first and last rows: with them the outer iteration applies
         # the finest level's stencil (in the hierarchy's dtype) in Laplacian form, apply_fine
-        self.ground = np.zeros((m, 2))
-        self.y0, self.y1 = np.empty(2 * n, dtype), np.empty(2 * n, dtype)  # two strips' vectors (relax_strips_wave)
+        self.ground = arena.take((m, 2), np.float64, zero=True)
+        self.y0, self.y1 = arena.take(2 * n, dtype), arena.take(2 * n, dtype)  # two strips' vectors (relax_strips_wave)
         # edge weights and the weighted image (image_stencil); float32: numpy's exp is twice
         # as fast there, and a weight's relative rounding (6e-8) is far below the map's accuracy
-        self.scratch = np.empty((5, m, n + 2), np.float32)
+        self.scratch = arena.take((5, m, n + 2), np.float32)
         self._kscratch = {}  # level: the K-cycle's five vectors there (allocated on first use)
-        self.rhs = np.empty((m, n))
+        self.rhs = arena.take((m, n), np.float64)
         self._outer = {}  # dtype: the outer iteration's vectors (allocated on first use)
         N = m * n
         self.run, self.start, self.par0, self.par1, self.length, self.size, self.lab_run, self.lab0, self.lab1 = (
-            np.empty(N, np.int32) for _ in range(9))
-        self.ibuf = np.empty(6 * n, np.int32)
-        self.invd0, self.invd1, self.g0 = np.empty(N // 2 + 2), np.empty(N // 2 + 2), np.empty(N // 2 + 2)
-        self.parent0 = np.empty(N // 2 + 2, np.int32)
-        self.rho0, self.rho1 = np.empty(N // 2 + 2), np.empty(N // 2 + 2)
+            arena.take(N, np.int32) for _ in range(9))
+        self.ibuf = arena.take(6 * n, np.int32)
+        self.invd0, self.invd1, self.g0 = (arena.take(N // 2 + 2, np.float64) for _ in range(3))
+        self.parent0 = arena.take(N // 2 + 2, np.int32)
+        self.rho0, self.rho1 = arena.take(N // 2 + 2, np.float64), arena.take(N // 2 + 2, np.float64)
         self.n_clusters = (0, 0)
-        self.first = np.empty(m + 1, np.int32)  # the clusters' nodes (cluster_members)
-        self.rows, self.m0, self.m1 = (np.empty(N, np.int32) for _ in range(3))
+        self.first = arena.take(m + 1, np.int32)  # the clusters' nodes (cluster_members)
+        self.rows, self.m0, self.m1 = (arena.take(N, np.int32) for _ in range(3))
+        self.outer(np.float32)  # the default path's vectors and K-cycle scratch, from the same arena
+        for k in (1, 2):
+            if k < len(sizes):
+                self.kscratch(k)
 
     def outer(self, dtype) -> tuple:
         """The outer iteration's vectors r, z, p, Ap and the iterate x, in `dtype`."""
         dtype = np.dtype(dtype)
         if dtype not in self._outer:
-            self._outer[dtype] = tuple(np.empty(self.shape, dtype) for _ in range(5))
+            self._outer[dtype] = tuple(self._arena.take(self.shape, dtype) for _ in range(5))
         return self._outer[dtype]
 
     def kscratch(self, k: int) -> tuple:
         if k not in self._kscratch:
-            self._kscratch[k] = tuple(np.empty(self.lists["C"][k].shape, self.dtype) for _ in range(5))
+            self._kscratch[k] = tuple(self._arena.take(self.lists["C"][k].shape, self.dtype) for _ in range(5))
         return self._kscratch[k]
 
     def fine(self):
