@@ -256,15 +256,18 @@ def _pcg(ws: mg.Workspace, tol: float, x0: np.ndarray | None, k_levels: tuple | 
     hierarchy = mg.Hierarchy(C, S, E, SE, NE, workspace=ws, clusters=not pre)
     r, z, p, Ap, x = ws.outer(np.float64 if pre else OUTER_DTYPE)  # x: valid until the next solve here
     scalar = x.dtype.type  # the updates' coefficients in the vectors' dtype: no conversions in their passes
+    bb = _dot(b, b)
+    stop = tol * tol * bb
     if x0 is None:
         x[:] = 0.0
         r[:] = b
+        rr = bb
     else:  # the cycle has no pre-smoothing: take the start's rough error off first
         x[:] = x0.T
         hierarchy.smooth(b, x)
         mg.residual_fine(S, E, SE, NE, ws.ground, b, x, r)
-    stop = tol * tol * _dot(b, b)
-    if _dot(r, r) <= stop:
+        rr = _dot(r, r)
+    if rr <= stop:
         return x.T, 0
     hierarchy.k_cycle_into(r, z, k_levels, pre)
     rz = hierarchy.correct_clusters(z, r, r)[0]
