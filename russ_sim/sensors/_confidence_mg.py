@@ -1519,18 +1519,15 @@ def cluster_setup(C, S, E, SE, NE, t0, t1, max_size, run, start, ibuf, par0, par
                             par[y] = par[x]
                             y = z
     n0 = _label_sets(par0, length, size, lab_run, R, max_size)
-    for i in range(N):
-        lab0[i] = lab_run[run[i]]
-    n1 = _label_sets(par1, length, size, lab_run, R, max_size)
-    for i in range(N):
-        lab1[i] = lab_run[run[i]]
+    lab_run1 = par0  # the level-0 parents are no longer needed: their room takes level 1's labels
+    n1 = _label_sets(par1, length, size, lab_run1, R, max_size)
+    cluster_members(run, lab_run, lab_run1, m, n, lab0, lab1, first, rows, m0, m1)  # then no branch on the speckle per node
     # 1_kᵀ A 1_k = Σ_{i∈k} (C_i − Σ_{j∈k} w_ij), and g0[k] = 1_Kᵀ A 1_k = Σ_{i∈k} (C_i −
     # Σ_{j∈K} w_ij): per node, then summed (entry −1 = the last: the nodes of no cluster)
     invd0[: n0 + 1] = 0.0
     invd1[: n1 + 1] = 0.0
     g0[: n0 + 1] = 0.0
     invd0[-1] = 0.0
-    cluster_members(lab0, lab1, m, n, first, rows, m0, m1)  # then no branch on the speckle per node
     for c in range(m):
         for k in range(first[c], first[c + 1]):
             r = rows[k]
@@ -1609,17 +1606,21 @@ def cluster_setup(C, S, E, SE, NE, t0, t1, max_size, run, start, ibuf, par0, par
 
 
 @njit(cache=True)
-def cluster_members(lab0, lab1, m, n, first, rows, m0, m1):
-    """The nodes in a cluster at either level, column by column: column c's are
-    rows[first[c]:first[c+1]], with their labels m0, m1 (−1: none at that level), so that
-    the corrections visit only them. Returns their number."""
+def cluster_members(run, lab_run0, lab_run1, m, n, lab0, lab1, first, rows, m0, m1):
+    """Each node's cluster at both levels (lab0, lab1, from its run's), and the nodes in a
+    cluster at either level, column by column: column c's are rows[first[c]:first[c+1]],
+    with their labels m0, m1 (−1: none at that level), so that the corrections visit only
+    them. One pass. Returns their number."""
     k = 0
     for c in range(m):
         first[c] = k
         base = c * n
         for r in range(n):
-            a0 = lab0[base + r]
-            a1 = lab1[base + r]
+            q = run[base + r]
+            a0 = lab_run0[q]
+            a1 = lab_run1[q]
+            lab0[base + r] = a0
+            lab1[base + r] = a1
             rows[k] = r
             m0[k] = a0
             m1[k] = a1
