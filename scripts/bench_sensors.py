@@ -39,6 +39,24 @@ def _median_ms(fn, frames: int) -> tuple[float, float]:
     return float(np.median(t)), float(np.percentile(t, 90) - np.percentile(t, 10)), float(t.min())
 
 
+def _interleaved_ms(fns, rounds: int) -> list[np.ndarray]:
+    """ms per call of each fn, called in turn for `rounds` rounds: this VM's speed drifts in
+    phases of seconds (up to 1.6x), so calls spread over the run sample its phases alike."""
+    for fn in fns:
+        fn()  # warm
+    t = [[] for _ in fns]
+    for _ in range(rounds):
+        for i, fn in enumerate(fns):
+            t0 = time.perf_counter()
+            fn()
+            t[i].append(time.perf_counter() - t0)
+    return [np.array(v) * 1e3 for v in t]
+
+
+def _summary(t: np.ndarray) -> tuple[float, float, float]:
+    return float(np.median(t)), float(np.percentile(t, 90) - np.percentile(t, 10)), float(t.min())
+
+
 def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--frames", type=int, default=30, help="frames timed per figure (default 30)")
@@ -96,10 +114,12 @@ def main() -> int:
     reps_exact = 3  # the SuperLU reference takes ~1.2 s a call
     conf = {}
     frames = [("twin", twin, None)] + [(f"twin{i + 2}", img, None) for i, (_, img) in enumerate(more_twins)]
-    for name, img, prev in frames + [("shadow", img1, img0)]:
+    frames.append(("shadow", img1, img0))
+    fast_t = _interleaved_ms([lambda img=img: confidence_map(img, method="fast") for _, img, _ in frames], reps)
+    for (name, img, prev), t in zip(frames, fast_t):
         exact = confidence_map(img, method="exact")
         entry = {"exact_ms": _median_ms(lambda img=img: confidence_map(img, method="exact"), reps_exact),
-                 "fast_ms": _median_ms(lambda img=img: confidence_map(img, method="fast"), reps),
+                 "fast_ms": _summary(t),
                  "iterations": _solve_fast(edge_weights(img), *img.shape, TOL, None)[1]}
         err = np.abs(confidence_map(img, method="fast") - exact)
         entry["fast_error_mean_max"] = (float(err.mean()), float(err.max()))
@@ -111,6 +131,9 @@ def main() -> int:
             entry["warm_error_mean_max"] = (float(err.mean()), float(err.max()))
         conf[name] = entry
     res["confidence"] = conf
+    twin_t = np.concatenate(fast_t[:-1])
+    res["confidence_fast_twin_all_ms"] = {"median": float(np.median(twin_t)), "p10": float(np.percentile(twin_t, 10)),
+                                          "p90": float(np.percentile(twin_t, 90)), "calls": int(twin_t.size)}
     print(f"Sensors at default settings (median of {args.frames} frames, and the best frame)")
     print(f"  RGB-D {cfg.width}x{cfg.height} capture (layered render + depth model + noise): "
           f"{res['rgbd_capture_ms'][0]:.1f} ms (best {res['rgbd_capture_ms'][2]:.1f})   goal ≤ 25 ms")
@@ -120,7 +143,8 @@ def main() -> int:
     print(f"  ground-truth segmentation (on request): {res['segmentation_ms'][0]:.1f} ms")
     print(f"  B-mode 375x550 (probe pressed on the arm): {res['bmode_ms'][0]:.1f} ms (best {res['bmode_ms'][2]:.1f})   goal ≤ 10 ms")
     labels = [("twin", "twin B-mode frame")] + [(f"twin{i + 2}", lab) for i, (lab, _) in enumerate(more_twins)]
-    print(f"  confidence map 550x375 (fast: median of {reps} calls; exact: of {reps_exact}):")
+    print(f"  confidence map 550x375 (fast: median of {reps} calls per frame, the frames called in turn; "
+          f"exact: of {reps_exact}):")
     for name, label in labels + [("shadow", "synthetic speckle + lumen + 60-column shadow")]:
         e = conf[name]
         goal = "goal ≤ 50 ms" if name != "shadow" else "(a stress frame: the goal is for twin frames)"
@@ -131,6 +155,9 @@ def main() -> int:
         if "warm_ms" in e:
             print(f"      warm-started from the previous frame's map: {e['warm_ms'][0]:.0f} ms, error mean "
                   f"{e['warm_error_mean_max'][0]:.4f} / max {e['warm_error_mean_max'][1]:.4f}")
+    a = res["confidence_fast_twin_all_ms"]
+    print(f"    all {a['calls']} fast calls on the twin frames: median {a['median']:.0f} ms "
+          f"(p10 {a['p10']:.0f}, p90 {a['p90']:.0f})   goal ≤ 50 ms")
     if args.out:
         out = {"figures_ms": res, "settings": {"camera": cfg.__dict__},
                "machine": {"cpu_count": os.cpu_count(), "platform": platform.platform(), "mujoco": mujoco.__version__}}

@@ -24,7 +24,9 @@ below (Dendy's black-box idea, coarsened in x only) is O(N) in setup and cycle.
     7, 8, 10, 13; the V-cycle 14), which the inner steps recover. Its cycles are V(0,1):
     no pre-smoothing, one FORWARD strip sweep after the correction (fewer iterations than
     the backward one, and in forward order the only corrected values a strip reads are at
-    coarse points, so no interpolation pass: relax_strips_wave). Flexible CG
+    coarse points, so no interpolation pass: relax_strips_wave). The inner steps take
+    A c and A d from the residual that sweep leaves (_k_combine_swept: nonzero on odd
+    columns only) instead of applying the operator (K-cycle 0.91x, measured). Flexible CG
     outside, as this cycle is neither symmetric nor linear. Below a tolerance of 1e-6 the
     fast path uses symmetric V(1,1) cycles instead (better asymptotic rate);
   * cluster corrections after each cycle (cluster_setup, cluster_correct): the error
@@ -40,6 +42,9 @@ below (Dendy's black-box idea, coarsened in x only) is O(N) in setup and cycle.
     and cycle vectors) is float32; the cycles stream these arrays, so halving them gives
     0.93× the time per frame (measured interleaved against float64 on 13 frames), with
     the same iteration counts and the same error against the exact map to 1e-4. The
+    arithmetic on them is float32 too (float32 constants in the recurrences: numba had
+    converted every load and store to float64): the sweeps' K-cycle 0.86×, the setup
+    0.83×, measured alternating on twin frames, with the same iterations. The
     outer CG's operator is the finest float32 stencil in Laplacian form (apply_fine: no
     rounded diagonal, which in an earlier float32 outer operator had left an error of
     mean 0.014 / max 0.127); its dot products are summed in float64. Its vectors are
@@ -1691,7 +1696,7 @@ class _Arena:
     """Arrays carved from a few large buffers. numpy asks the kernel for transparent huge
     pages on buffers of 4 MiB and more (madvise), so a workspace's ~50 MB sit on 2 MiB
     pages instead of ~12,000 small ones, whose TLB misses the cycles' many streams
-    otherwise pay (measured below, Workspace)."""
+    otherwise pay (measured: Workspace)."""
 
     CHUNK = 1 << 25  # bytes per buffer (32 MiB)
 
@@ -1715,7 +1720,8 @@ class _Arena:
 class Workspace:
     """Every level's arrays for one fine-grid shape (m columns × n rows), allocated once:
     fresh large arrays cost page faults on every frame (measured: several ms per frame).
-    All of them come from one arena of huge pages (_Arena)."""
+    All of them come from an arena of huge pages (_Arena: 0.97–0.99× per frame,
+    measured alternating)."""
 
     def __init__(self, m: int, n: int, dtype=np.float64):
         self.shape = (m, n)
