@@ -1383,8 +1383,9 @@ def _dots(z, u, v):
 # --- clusters: the near-null modes the hierarchy cannot see ------------------------------
 #
 # (numba passes every array argument of a call with a reference count: in loops over
-# nodes, small helpers taking arrays cost ~100 ns a call, measured. The finds and stencil
-# rows below are therefore written out in place.)
+# nodes, small helpers taking arrays cost ~100 ns a call, measured. The stencil rows below
+# are therefore written out in place, and the union is inlined by numba (_unite: the same
+# time as written out, measured).)
 
 @njit(cache=True)
 def _label_sets(par, length, size, lab, R, max_size):
@@ -1406,6 +1407,28 @@ def _label_sets(par, length, size, lab, R, max_size):
     return nk
 
 
+@njit(cache=True, inline="always")  # inlined into the loops: no call, no reference counts
+def _unite(par, x, y):
+    """Union of the sets of x and y (roots: the smaller index): Rem's algorithm with
+    splicing (Patwary, Blair & Manne, SEA 2010); most pairs here already share a set and
+    stop at the first test."""
+    while par[x] != par[y]:
+        if par[x] > par[y]:
+            if x == par[x]:
+                par[x] = par[y]
+                return
+            z = par[x]
+            par[x] = par[y]
+            x = z
+        else:
+            if y == par[y]:
+                par[y] = par[x]
+                return
+            z = par[y]
+            par[y] = par[x]
+            y = z
+
+
 @njit(cache=True)
 def cluster_setup(C, S, E, SE, NE, t0, t1, max_size, run, start, ibuf, par0, par1, length, size, lab_run, lab0, lab1,
                   invd0, invd1, g0, parent0, first, rows, m0, m1):
@@ -1417,8 +1440,8 @@ def cluster_setup(C, S, E, SE, NE, t0, t1, max_size, run, start, ibuf, par0, par
     room for one more entry, written by the nodes of no cluster; first, rows, m0, m1: the
     clusters' nodes (cluster_members), listed before the diagonals so that these visit
     only them. Returns (n0, n1). The rest: int32 scratch of m·n (run, start, par0, par1,
-    length, size, lab_run) and 6·n (ibuf). (numba passes every array argument of a call with a reference count: a
-    helper called per node or union costs ~100 ns, measured, so the loops are written out.)
+    length, size, lab_run) and 6·n (ibuf). (A helper called per node would cost ~100 ns
+    in reference counts, measured: the loops are written out, the union inlined.)
 
     Union-find on the vertical runs of links ≥ t0 (run[i]: node i's run), so that an
     edge costs a union only where it joins a new pair of runs: the consecutive edges
@@ -1426,9 +1449,9 @@ def cluster_setup(C, S, E, SE, NE, t0, t1, max_size, run, start, ibuf, par0, par
     on them mispredict half the time (measured: ~5 ns a node): the runs and the list of
     new pairs are formed without branches (the new-pair flags in a vectorised pass: t0,
     t1 in the weights' dtype, or the comparisons convert), the unions only are branched
-    on. The unions are Rem's with splicing (Patwary, Blair & Manne, SEA 2010): most
-    pairs are already in one set and stop at the first step. Measured on twin frames,
-    against path halving and a flag loop with carried state: 3.5 → ~2 ms."""
+    on. The unions are Rem's with splicing (_unite): most pairs are already in one set
+    and stop at the first test. Measured on twin frames, against path halving and a flag
+    loop with carried state: the union phase 3.4–3.6 → 2.45 ms."""
     m, n = C.shape
     N = m * n
     R = 0
@@ -1456,21 +1479,7 @@ def cluster_setup(C, S, E, SE, NE, t0, t1, max_size, run, start, ibuf, par0, par
         for k in range(q):
             x = ibuf[k] - 1
             y = ibuf[k]
-            while par1[x] != par1[y]:  # union (Rem's, with splicing), written out: see above
-                if par1[x] > par1[y]:
-                    if x == par1[x]:
-                        par1[x] = par1[y]
-                        break
-                    z = par1[x]
-                    par1[x] = par1[y]
-                    x = z
-                else:
-                    if y == par1[y]:
-                        par1[y] = par1[x]
-                        break
-                    z = par1[y]
-                    par1[y] = par1[x]
-                    y = z
+            _unite(par1, x, y)
         if c == 0:
             continue
         prev = base - n
@@ -1508,21 +1517,7 @@ def cluster_setup(C, S, E, SE, NE, t0, t1, max_size, run, start, ibuf, par0, par
                     r = ibuf[level * n + k]
                     x = rp[r]
                     y = rc[r + dr]
-                    while par[x] != par[y]:  # union (Rem's, with splicing), written out: see above
-                        if par[x] > par[y]:
-                            if x == par[x]:
-                                par[x] = par[y]
-                                break
-                            z = par[x]
-                            par[x] = par[y]
-                            x = z
-                        else:
-                            if y == par[y]:
-                                par[y] = par[x]
-                                break
-                            z = par[y]
-                            par[y] = par[x]
-                            y = z
+                    _unite(par, x, y)
     n0 = _label_sets(par0, length, size, lab_run, R, max_size)
     lab_run1 = par0  # the level-0 parents are no longer needed: their room takes level 1's labels
     n1 = _label_sets(par1, length, size, lab_run1, R, max_size)
