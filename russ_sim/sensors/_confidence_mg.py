@@ -1225,9 +1225,9 @@ def _k_combine(C, S, E, SE, NE, b, c, v, rt):
 
 
 @njit(cache=True)
-def _k_finish(C, S, E, SE, NE, c, v, d, w, rt, rho1, a1, x):
-    """Second half: x = the A-norm-optimal combination of c and d (two flexible CG steps)."""
-    beta, gam, a2 = _apply(C, S, E, SE, NE, d, w, True, v, rt)
+def _k_combination(c, d, rho1, a1, beta, gam, a2, x):
+    """x = t1·c + t2·d minimising the A-norm error over span{c, d}, from rho1 = c·Ac,
+    a1 = c·b, beta = d·Ad, gam = d·Ac, a2 = d·rt (rt = b − (a1/rho1)·Ac)."""
     m, n = c.shape
     rho2 = beta - gam * gam / rho1
     if rho2 <= 1e-14 * beta:  # d adds nothing new: one step
@@ -1237,6 +1237,13 @@ def _k_finish(C, S, E, SE, NE, c, v, d, w, rt, rho1, a1, x):
     for i in range(m):
         for j in range(n):
             x[i, j] = t1 * c[i, j] + t2 * d[i, j]
+
+
+@njit(cache=True)
+def _k_finish(C, S, E, SE, NE, c, v, d, w, rt, rho1, a1, x):
+    """Second half: x = the A-norm-optimal combination of c and d (two flexible CG steps)."""
+    beta, gam, a2 = _apply(C, S, E, SE, NE, d, w, True, v, rt)
+    _k_combination(c, d, rho1, a1, beta, gam, a2, x)
 
 
 @njit(cache=True, fastmath={"reassoc", "contract"}, inline="always")
@@ -1302,32 +1309,16 @@ def _k_finish_swept(E, SE, NE, b, c, d, xc, rho_c, rho_d, rt, rho1, a1, x):
     """_k_finish with A d = rt − ρ_d and A c = b − ρ_c from the sweeps' bookkeeping (as
     _k_combine_swept; d the cycle of rt, its last coarse correction xc)."""
     m, n = b.shape
-    a2 = 0.0
-    db = 0.0
+    a2, db = _dots(d, rt, b)
     drc = 0.0
     drd = 0.0
-    for col in range(m):
+    for col in range(1, m - 1, 2):
+        drd += _swept_column(E, SE, NE, d, xc, rho_d, col, n)
         dc = d[col]
-        bc = b[col]
-        tc = rt[col]
+        rc = rho_c[col]
         for r in range(n):
-            a2 += dc[r] * tc[r]
-            db += dc[r] * bc[r]
-        if col % 2 == 1 and col + 1 < m:
-            drd += _swept_column(E, SE, NE, d, xc, rho_d, col, n)
-            rc = rho_c[col]
-            for r in range(n):
-                drc += dc[r] * rc[r]
-    beta = a2 - drd
-    gam = db - drc
-    rho2 = beta - gam * gam / rho1
-    if rho2 <= 1e-14 * beta:  # d adds nothing new: one step
-        t1, t2 = a1 / rho1, 0.0
-    else:
-        t1, t2 = a1 / rho1 - gam * a2 / (rho1 * rho2), a2 / rho2
-    for i in range(m):
-        for j in range(n):
-            x[i, j] = t1 * c[i, j] + t2 * d[i, j]
+            drc += dc[r] * rc[r]
+    _k_combination(c, d, rho1, a1, a2 - drd, db - drc, a2, x)
 
 
 @njit(cache=True)
@@ -1413,20 +1404,14 @@ def _unite(par, x, y):
     splicing (Patwary, Blair & Manne, SEA 2010); most pairs here already share a set and
     stop at the first test."""
     while par[x] != par[y]:
-        if par[x] > par[y]:
-            if x == par[x]:
-                par[x] = par[y]
-                return
-            z = par[x]
+        if par[x] < par[y]:  # x: the one whose parent is the larger
+            x, y = y, x
+        if x == par[x]:
             par[x] = par[y]
-            x = z
-        else:
-            if y == par[y]:
-                par[y] = par[x]
-                return
-            z = par[y]
-            par[y] = par[x]
-            y = z
+            return
+        z = par[x]
+        par[x] = par[y]  # splice: x's parent drops to y's
+        x = z
 
 
 @njit(cache=True)
@@ -1675,16 +1660,7 @@ def cluster_correct(E, SE, NE, z, xc, first, rows, m0, m1, invd0, invd1, g0, par
         zc = z[c]
         for k in range(first[c], first[c + 1]):
             zc[rows[k]] += rho0[m0[k]] + rho1[m1[k]]
-    zu = 0.0
-    zv = 0.0
-    for c in range(m):
-        zc = z[c]
-        uc = u[c]
-        vc = v[c]
-        for r in range(n):
-            zu += zc[r] * uc[r]
-            zv += zc[r] * vc[r]
-    return zu, zv
+    return _dots(z, u, v)
 
 
 class _Arena:
