@@ -1664,14 +1664,13 @@ def cluster_correct(E, SE, NE, z, xc, first, rows, m0, m1, invd0, invd1, g0, par
 
 
 class _Arena:
-    """Arrays carved from a few large buffers. numpy asks the kernel for transparent huge
-    pages on buffers of 4 MiB and more (madvise), so a workspace's ~50 MB sit on 2 MiB
-    pages instead of ~12,000 small ones, whose TLB misses the cycles' many streams
-    otherwise pay (measured: Workspace)."""
+    """Arrays carved from large buffers (a new one when the current is full). numpy asks
+    the kernel for transparent huge pages on buffers of 4 MiB and more (madvise), so a
+    workspace's ~50 MB sit on 2 MiB pages instead of ~12,000 small ones, whose TLB misses
+    the cycles' many streams otherwise pay (measured: Workspace)."""
 
-    CHUNK = 1 << 25  # bytes per buffer (32 MiB)
-
-    def __init__(self):
+    def __init__(self, chunk: int):
+        self.chunk = int(chunk)  # bytes per buffer
         self._buf = None
         self._used = 0
 
@@ -1679,7 +1678,7 @@ class _Arena:
         dtype = np.dtype(dtype)
         size = int(np.prod(shape)) * dtype.itemsize
         if self._buf is None or self._used + size > self._buf.size:
-            self._buf = np.empty(max(self.CHUNK, size), np.uint8)
+            self._buf = np.empty(max(self.chunk, size), np.uint8)
             self._used = 0
         a = self._buf[self._used:self._used + size].view(dtype).reshape(shape)
         self._used += -(-size // 64) * 64  # the next array on a cache line of its own
@@ -1697,7 +1696,9 @@ class Workspace:
     def __init__(self, m: int, n: int, dtype=np.float64):
         self.shape = (m, n)
         self.dtype = np.dtype(dtype)
-        self._arena = arena = _Arena()
+        # one buffer for all (~250 bytes per fine node with a float32 hierarchy, 51 MB at
+        # 550×375); small workspaces stay under numpy's 4 MiB huge-page threshold
+        self._arena = arena = _Arena(260 * m * n * max(self.dtype.itemsize, 4) // 4)
         sizes = [m]
         while sizes[-1] > 1:
             sizes.append((sizes[-1] + 1) // 2)
