@@ -28,15 +28,15 @@ from russ_sim.sensors import CameraConfig, RGBDCamera
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 
 
-def _median_ms(fn, frames: int) -> tuple[float, float]:
+def _median_ms(fn, frames: int) -> tuple[float, float, float]:
+    """(median, p90 − p10, best) ms of `frames` calls after a warm one."""
     fn()  # warm
     t = []
     for _ in range(frames):
         t0 = time.perf_counter()
         fn()
         t.append(time.perf_counter() - t0)
-    t = np.array(t) * 1e3
-    return float(np.median(t)), float(np.percentile(t, 90) - np.percentile(t, 10)), float(t.min())
+    return _summary(np.array(t) * 1e3)
 
 
 def _interleaved_ms(fns, rounds: int) -> list[np.ndarray]:

@@ -259,6 +259,36 @@ def line_factor(C, S, c, cp, inv):
 STRIP_RECORD = 11  # coefficients per block row of strip_factor_into
 
 
+@njit(cache=True, inline="always", error_model="numpy")
+def _factor_row(fj, r, d00, d01, d11, l00, l01, l10, l11, u00, u01, u10, u11, g00, g01, g10, g11, one):
+    """One block row r of strip_factor_into into fj (the strip's f): D_r (d00, d01, d11),
+    the couplings L_r and U_r (zero where there is no row), G of the row before; returns
+    this row's G."""
+    d00 -= l00 * g00 + l01 * g10
+    d01 -= l00 * g01 + l01 * g11
+    d11 -= l10 * g01 + l11 * g11
+    inv_det = one / (d00 * d11 - d01 * d01)
+    a00 = d11 * inv_det
+    a01 = -d01 * inv_det
+    a11 = d00 * inv_det
+    fj[0, r] = a00
+    fj[1, r] = a01
+    fj[2, r] = a11
+    fj[3, r] = -(a00 * l00 + a01 * l10)
+    fj[4, r] = -(a00 * l01 + a01 * l11)
+    fj[5, r] = -(a01 * l00 + a11 * l10)
+    fj[6, r] = -(a01 * l01 + a11 * l11)
+    g00 = a00 * u00 + a01 * u10
+    g01 = a00 * u01 + a01 * u11
+    g10 = a01 * u00 + a11 * u10
+    g11 = a01 * u01 + a11 * u11
+    fj[7, r] = g00
+    fj[8, r] = g01
+    fj[9, r] = g10
+    fj[10, r] = g11
+    return g00, g01, g10, g11
+
+
 @njit(cache=True, error_model="numpy")  # no zero-division checks in the loop
 def strip_factor_into(C, S, E, SE, NE, f):
     """Block-Thomas factors of the two-column strips (c, c+1), c = 0, 2, 4, …, as
@@ -272,14 +302,15 @@ def strip_factor_into(C, S, E, SE, NE, f):
     the row after U_r = L_{after}ᵀ. Stores Dp_r⁻¹ (symmetric: a00, a01, a11),
     M_r = −Dp_r⁻¹ L_r (m00 … m11) and G_r = Dp_r⁻¹ U_r (g00 … g11); with M_r stored, the
     solve's elimination y_r = Dp_r⁻¹ s_r + M_r y_before is two multiply-adds deep per row
-    instead of four. A pair of strips per pass, written out with separate variables: each
+    instead of four. A pair of strips per pass, each with its own variables: each
     recurrence (a division per row) is latency-bound, and the two chains overlap only if
     no value is selected between them (measured: a select per row between the strips'
-    G, or a helper inlined by numba, made the pass 2.6x slower). The constants are
-    float32, so on float32 arrays (the fast path) the recurrences run in float32: 0.58x
-    the time of float64 arithmetic, factors within 1.4e-3 of it, and the same iterations
-    and worst errors on 84 twin frames (measured); on float64 arrays numba unifies them
-    to float64."""
+    G made the pass 2.6x slower). A row is one inlined helper (_factor_row: the same time
+    as the two rows written out, 0.99–1.04x, measured with float32 arithmetic). The
+    constants are float32, so on float32 arrays (the fast path) the recurrences run in
+    float32: 0.58x the time of float64 arithmetic, factors within 1.4e-3 of it, and the
+    same iterations and worst errors on 84 twin frames (measured); on float64 arrays
+    numba unifies them to float64."""
     m, n = C.shape
     nb = m // 2
     one = np.float32(1.0)
@@ -288,89 +319,33 @@ def strip_factor_into(C, S, E, SE, NE, f):
         ja = j0  # LU
         jb = j0 + 1  # UL (if it exists)
         two = jb < nb
+        ca = 2 * ja
+        cb = 2 * jb
+        fa = f[ja]
+        fb = f[jb] if two else f[ja]
         ga00 = ga01 = ga10 = ga11 = zero  # G of the row before, strip ja …
         gb00 = gb01 = gb10 = gb11 = zero  # … and strip jb
         for t in range(n):
+            first = t > 0  # a row before in elimination order
+            last = t < n - 1  # a row after
             ra = t
-            ca = 2 * ja
-            d00 = C[ca, ra]
-            d01 = -E[ca, ra]
-            d11 = C[ca + 1, ra]
-            l00 = l01 = l10 = l11 = zero
-            if t > 0:
-                l00 = -S[ca, ra - 1]
-                l01 = -NE[ca, ra]
-                l10 = -SE[ca, ra - 1]
-                l11 = -S[ca + 1, ra - 1]
-                d00 -= l00 * ga00 + l01 * ga10
-                d01 -= l00 * ga01 + l01 * ga11
-                d11 -= l10 * ga01 + l11 * ga11
-            inv_det = one / (d00 * d11 - d01 * d01)
-            a00 = d11 * inv_det
-            a01 = -d01 * inv_det
-            a11 = d00 * inv_det
-            f[ja, 0, ra] = a00
-            f[ja, 1, ra] = a01
-            f[ja, 2, ra] = a11
-            f[ja, 3, ra] = -(a00 * l00 + a01 * l10)
-            f[ja, 4, ra] = -(a00 * l01 + a01 * l11)
-            f[ja, 5, ra] = -(a01 * l00 + a11 * l10)
-            f[ja, 6, ra] = -(a01 * l01 + a11 * l11)
-            ga00 = ga01 = ga10 = ga11 = zero
-            if t < n - 1:
-                u00 = -S[ca, ra]
-                u01 = -SE[ca, ra]
-                u10 = -NE[ca, ra + 1]
-                u11 = -S[ca + 1, ra]
-                ga00 = a00 * u00 + a01 * u10
-                ga01 = a00 * u01 + a01 * u11
-                ga10 = a01 * u00 + a11 * u10
-                ga11 = a01 * u01 + a11 * u11
-            f[ja, 7, ra] = ga00
-            f[ja, 8, ra] = ga01
-            f[ja, 9, ra] = ga10
-            f[ja, 10, ra] = ga11
+            ga00, ga01, ga10, ga11 = _factor_row(
+                fa, ra, C[ca, ra], -E[ca, ra], C[ca + 1, ra],
+                -S[ca, ra - 1] if first else zero, -NE[ca, ra] if first else zero,
+                -SE[ca, ra - 1] if first else zero, -S[ca + 1, ra - 1] if first else zero,
+                -S[ca, ra] if last else zero, -SE[ca, ra] if last else zero,
+                -NE[ca, ra + 1] if last else zero, -S[ca + 1, ra] if last else zero,
+                ga00, ga01, ga10, ga11, one)
             if not two:
                 continue
             rb = n - 1 - t
-            cb = 2 * jb
-            d00 = C[cb, rb]
-            d01 = -E[cb, rb]
-            d11 = C[cb + 1, rb]
-            l00 = l01 = l10 = l11 = zero
-            if t > 0:
-                l00 = -S[cb, rb]
-                l01 = -SE[cb, rb]
-                l10 = -NE[cb, rb + 1]
-                l11 = -S[cb + 1, rb]
-                d00 -= l00 * gb00 + l01 * gb10
-                d01 -= l00 * gb01 + l01 * gb11
-                d11 -= l10 * gb01 + l11 * gb11
-            inv_det = one / (d00 * d11 - d01 * d01)
-            a00 = d11 * inv_det
-            a01 = -d01 * inv_det
-            a11 = d00 * inv_det
-            f[jb, 0, rb] = a00
-            f[jb, 1, rb] = a01
-            f[jb, 2, rb] = a11
-            f[jb, 3, rb] = -(a00 * l00 + a01 * l10)
-            f[jb, 4, rb] = -(a00 * l01 + a01 * l11)
-            f[jb, 5, rb] = -(a01 * l00 + a11 * l10)
-            f[jb, 6, rb] = -(a01 * l01 + a11 * l11)
-            gb00 = gb01 = gb10 = gb11 = zero
-            if t < n - 1:
-                u00 = -S[cb, rb - 1]
-                u01 = -NE[cb, rb]
-                u10 = -SE[cb, rb - 1]
-                u11 = -S[cb + 1, rb - 1]
-                gb00 = a00 * u00 + a01 * u10
-                gb01 = a00 * u01 + a01 * u11
-                gb10 = a01 * u00 + a11 * u10
-                gb11 = a01 * u01 + a11 * u11
-            f[jb, 7, rb] = gb00
-            f[jb, 8, rb] = gb01
-            f[jb, 9, rb] = gb10
-            f[jb, 10, rb] = gb11
+            gb00, gb01, gb10, gb11 = _factor_row(
+                fb, rb, C[cb, rb], -E[cb, rb], C[cb + 1, rb],
+                -S[cb, rb] if first else zero, -SE[cb, rb] if first else zero,
+                -NE[cb, rb + 1] if first else zero, -S[cb + 1, rb] if first else zero,
+                -S[cb, rb - 1] if last else zero, -NE[cb, rb] if last else zero,
+                -SE[cb, rb - 1] if last else zero, -S[cb + 1, rb - 1] if last else zero,
+                gb00, gb01, gb10, gb11, one)
 
 
 def strip_factor(C, S, E, SE, NE):
@@ -636,7 +611,9 @@ def _substitute_and_eliminate(E, SE, NE, f, x, yp0, yp1, yq0, yq1, c, n):
     elimination, which reads P's new column c−1 (in registers, as it is formed). P was
     eliminated in the opposite direction to Q (strip_factor_into), so both recurrences
     run the same way, two independent chains at once: Q at row r needs P's rows r−1 … r+1,
-    i.e. P one row ahead. yq: Q's Dp⁻¹ s without the left coupling (_strip_rhs)."""
+    i.e. P one row ahead. yq: Q's Dp⁻¹ s without the left coupling (_strip_rhs). The two
+    directions are written out (measured: one loop with the direction as a runtime step
+    took 1.66x the time)."""
     zero = np.float32(0.0)  # float32 arrays: float32 arithmetic (numba unifies it with float64 ones)
     fp = f[c // 2 - 1]
     fq = f[c // 2]
@@ -1322,19 +1299,32 @@ def _k_finish_swept(E, SE, NE, b, c, d, xc, rho_c, rho_d, rt, rho1, a1, x):
 
 
 @njit(cache=True)
+def _k_first(C, S, E, SE, NE, b, c, xc, v, rt, swept):
+    """The K-steps' first half: A c from the last sweep's bookkeeping if swept (the cycle
+    that made c ended with a forward strip sweep after the coarse correction xc), else
+    from the operator."""
+    if swept:
+        return _k_combine_swept(E, SE, NE, b, c, xc, v, rt)
+    return _k_combine(C, S, E, SE, NE, b, c, v, rt)
+
+
+@njit(cache=True)
+def _k_second(C, S, E, SE, NE, b, c, v, d, w, rt, xc, rho1, a1, x, swept):
+    """The K-steps' second half, as _k_first (v: A c, or its bookkeeping residual)."""
+    if swept:
+        _k_finish_swept(E, SE, NE, b, c, d, xc, v, w, rt, rho1, a1, x)
+    else:
+        _k_finish(C, S, E, SE, NE, c, v, d, w, rt, rho1, a1, x)
+
+
+@njit(cache=True)
 def _k_level1(Cs, Ss, Es, SEs, NEs, cps, invs, fs, pws, pes, bs, xs, c2, v2, d2, w2, rt2, b, x, y0, y1, pre):
     """The cycle from level 1 with two flexible CG steps on level 2 (b, x: level-1 vectors)."""
     _down(Cs[1], Ss[1], Es[1], SEs[1], NEs[1], cps[1], invs[1], fs[1], pws[1], pes[1], b, x, bs[2], y0, y1, pre)
     _v_cycle(Cs, Ss, Es, SEs, NEs, cps, invs, fs, pws, pes, bs, xs, 2, bs[2], c2, y0, y1, pre)
-    if pre:
-        rho1, a1 = _k_combine(Cs[2], Ss[2], Es[2], SEs[2], NEs[2], bs[2], c2, v2, rt2)
-    else:
-        rho1, a1 = _k_combine_swept(Es[2], SEs[2], NEs[2], bs[2], c2, xs[3], v2, rt2)
+    rho1, a1 = _k_first(Cs[2], Ss[2], Es[2], SEs[2], NEs[2], bs[2], c2, xs[3], v2, rt2, not pre)
     _v_cycle(Cs, Ss, Es, SEs, NEs, cps, invs, fs, pws, pes, bs, xs, 2, rt2, d2, y0, y1, pre)
-    if pre:
-        _k_finish(Cs[2], Ss[2], Es[2], SEs[2], NEs[2], c2, v2, d2, w2, rt2, rho1, a1, xs[2])
-    else:
-        _k_finish_swept(Es[2], SEs[2], NEs[2], bs[2], c2, d2, xs[3], v2, w2, rt2, rho1, a1, xs[2])
+    _k_second(Cs[2], Ss[2], Es[2], SEs[2], NEs[2], bs[2], c2, v2, d2, w2, rt2, xs[3], rho1, a1, xs[2], not pre)
     _up(Cs[1], Ss[1], Es[1], SEs[1], NEs[1], cps[1], invs[1], fs[1], pws[1], pes[1], b, x, xs[2], y0, y1, pre)
 
 
@@ -1347,15 +1337,9 @@ def k12_cycle(Cs, Ss, Es, SEs, NEs, cps, invs, fs, pws, pes, bs, xs, c1, v1, d1,
     needs at least four levels."""
     _down(Cs[0], Ss[0], Es[0], SEs[0], NEs[0], cps[0], invs[0], fs[0], pws[0], pes[0], b0, x0, bs[1], y0, y1, pre)
     _k_level1(Cs, Ss, Es, SEs, NEs, cps, invs, fs, pws, pes, bs, xs, c2, v2, d2, w2, rt2, bs[1], c1, y0, y1, pre)
-    if pre:
-        rho1, a1 = _k_combine(Cs[1], Ss[1], Es[1], SEs[1], NEs[1], bs[1], c1, v1, rt1)
-    else:
-        rho1, a1 = _k_combine_swept(Es[1], SEs[1], NEs[1], bs[1], c1, xs[2], v1, rt1)
+    rho1, a1 = _k_first(Cs[1], Ss[1], Es[1], SEs[1], NEs[1], bs[1], c1, xs[2], v1, rt1, not pre)
     _k_level1(Cs, Ss, Es, SEs, NEs, cps, invs, fs, pws, pes, bs, xs, c2, v2, d2, w2, rt2, rt1, d1, y0, y1, pre)
-    if pre:
-        _k_finish(Cs[1], Ss[1], Es[1], SEs[1], NEs[1], c1, v1, d1, w1, rt1, rho1, a1, xs[1])
-    else:
-        _k_finish_swept(Es[1], SEs[1], NEs[1], bs[1], c1, d1, xs[2], v1, w1, rt1, rho1, a1, xs[1])
+    _k_second(Cs[1], Ss[1], Es[1], SEs[1], NEs[1], bs[1], c1, v1, d1, w1, rt1, xs[2], rho1, a1, xs[1], not pre)
     _up(Cs[0], Ss[0], Es[0], SEs[0], NEs[0], cps[0], invs[0], fs[0], pws[0], pes[0], b0, x0, xs[1], y0, y1, pre)
 
 
@@ -1730,10 +1714,6 @@ class Workspace:
         self.n_clusters = (0, 0)
         self.first = arena.take(m + 1, np.int32)  # the clusters' nodes (cluster_members)
         self.rows, self.m0, self.m1 = (arena.take(N, np.int32) for _ in range(3))
-        self.outer(np.float32)  # the default path's vectors and K-cycle scratch, from the same arena
-        for k in (1, 2):
-            if k < len(sizes):
-                self.kscratch(k)
 
     def outer(self, dtype) -> tuple:
         """The outer iteration's vectors r, z, p, Ap and the iterate x, in `dtype`."""
@@ -1842,16 +1822,11 @@ class Hierarchy:
             c, v, d, w, rt = ws.kscratch(k + 1)
             stencil = (L["C"][k + 1], L["S"][k + 1], L["E"][k + 1], L["SE"][k + 1], L["NE"][k + 1])
             swept = not pre and k + 2 < len(self.levels)  # level k + 1's cycle ends with a strip sweep
+            xcc = L["x"][min(k + 2, len(self.levels) - 1)]  # the coarse correction of level k + 1's last sweep
             self._cycle(k + 1, bc, c, k_levels, pre)
-            if swept:
-                rho1, a1 = _k_combine_swept(*stencil[2:], bc, c, L["x"][k + 2], v, rt)
-            else:
-                rho1, a1 = _k_combine(*stencil, bc, c, v, rt)
+            rho1, a1 = _k_first(*stencil, bc, c, xcc, v, rt, swept)
             self._cycle(k + 1, rt, d, k_levels, pre)
-            if swept:
-                _k_finish_swept(*stencil[2:], bc, c, d, L["x"][k + 2], v, w, rt, rho1, a1, xc)
-            else:
-                _k_finish(*stencil, c, v, d, w, rt, rho1, a1, xc)
+            _k_second(*stencil, bc, c, v, d, w, rt, xcc, rho1, a1, xc, swept)
         else:
             self._cycle(k + 1, bc, xc, k_levels, pre)
         _up(*lv, b, x, xc, ws.y0, ws.y1, pre)
