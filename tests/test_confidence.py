@@ -386,16 +386,17 @@ def test_restriction_after_a_sweep_equals_the_restricted_residual(W):
 
 
 @pytest.mark.parametrize("kind, seed", [("backward", 11), ("wave", 13)])
-@pytest.mark.parametrize("W, add", [(10, True), (11, True), (10, False), (11, False), (1, False), (2, True),
-                                    (3, False), (5, True)])
-def test_sweep_with_just_in_time_prolongation(W, add, kind, seed):
+@pytest.mark.parametrize("H, W, add", [(15, 10, True), (15, 11, True), (15, 10, False), (15, 11, False),
+                                       (15, 1, False), (15, 2, True), (15, 3, False), (15, 5, True),
+                                       (3, 10, True), (4, 11, False), (5, 10, False)])  # n = H − 2 rows: 1, 2, 3
+def test_sweep_with_just_in_time_prolongation(H, W, add, kind, seed):
     # relax_strips_corrected (backward) and relax_strips_wave (forward, substitutions
     # overlapped with eliminations) must equal the plain sequence: x (+)= P xc, then the
     # sweep in that direction.
     from russ_sim.sensors import _confidence_mg as mg
 
     backward = kind == "backward"
-    C, S, E, SE, NE, _ = _random_stencil(15, W, seed=seed)
+    C, S, E, SE, NE, _ = _random_stencil(H, W, seed=seed)
     rng = np.random.default_rng(seed - 5)
     b = rng.normal(size=C.shape)
     h = mg.Hierarchy(C, S, E, SE, NE)

@@ -256,7 +256,7 @@ def line_factor(C, S, c, cp, inv):
         cp[r] = -S[c, r] * inv[r]
 
 
-STRIP_RECORD = 11  # coefficients per block row of strip_factor_into
+STRIP_RECORD = 11  # coefficients per block row of strip_factor_into (contiguous per row)
 
 
 @njit(cache=True, inline="always", error_model="numpy")
@@ -271,28 +271,29 @@ def _factor_row(fj, r, d00, d01, d11, l00, l01, l10, l11, u00, u01, u10, u11, g0
     a00 = d11 * inv_det
     a01 = -d01 * inv_det
     a11 = d00 * inv_det
-    fj[0, r] = a00
-    fj[1, r] = a01
-    fj[2, r] = a11
-    fj[3, r] = -(a00 * l00 + a01 * l10)
-    fj[4, r] = -(a00 * l01 + a01 * l11)
-    fj[5, r] = -(a01 * l00 + a11 * l10)
-    fj[6, r] = -(a01 * l01 + a11 * l11)
+    fr = fj[r]
+    fr[0] = a00
+    fr[1] = a01
+    fr[2] = a11
+    fr[3] = -(a00 * l00 + a01 * l10)
+    fr[4] = -(a00 * l01 + a01 * l11)
+    fr[5] = -(a01 * l00 + a11 * l10)
+    fr[6] = -(a01 * l01 + a11 * l11)
     g00 = a00 * u00 + a01 * u10
     g01 = a00 * u01 + a01 * u11
     g10 = a01 * u00 + a11 * u10
     g11 = a01 * u01 + a11 * u11
-    fj[7, r] = g00
-    fj[8, r] = g01
-    fj[9, r] = g10
-    fj[10, r] = g11
+    fr[7] = g00
+    fr[8] = g01
+    fr[9] = g10
+    fr[10] = g11
     return g00, g01, g10, g11
 
 
 @njit(cache=True, error_model="numpy")  # no zero-division checks in the loop
 def strip_factor_into(C, S, E, SE, NE, f):
     """Block-Thomas factors of the two-column strips (c, c+1), c = 0, 2, 4, …, as
-    f[c // 2, 0:11, r] (per strip, eleven rows of coefficients). Even strips are
+    f[c // 2, r, 0:11] (per strip and block row, a record of eleven coefficients). Even strips are
     eliminated top to bottom (LU), odd strips bottom to top (UL): in a forward sweep the
     back substitution of one strip then runs in the same direction as the elimination of
     the next, which reads its results, so the two recurrences overlap (relax_strips_wave).
@@ -349,7 +350,7 @@ def strip_factor_into(C, S, E, SE, NE, f):
 
 
 def strip_factor(C, S, E, SE, NE):
-    f = np.empty((max(C.shape[0] // 2, 1), STRIP_RECORD, C.shape[1]))
+    f = np.empty((max(C.shape[0] // 2, 1), C.shape[1], STRIP_RECORD))
     strip_factor_into(C, S, E, SE, NE, f)
     return f
 
@@ -360,11 +361,11 @@ def _relax_strip(C, S, E, SE, NE, f, b, x, c, y0, y1, fresh=False):
     (fresh: column c+2 is taken as 0 and not read); strip c // 2 even: eliminated
     downwards, odd: upwards, as factored (strip_factor_into).
 
-    In three passes: s = b + the held neighbours' couplings and t = Dp⁻¹ s for all rows
-    (independent rows: vectorised), then the forward recurrence y_r = t_r + M_r y_{r−1}
-    and the back substitution, which carry the previous row in registers (both are
-    latency-bound; a store-to-load round trip per row would lengthen them). Measured:
-    0.85× the time of one fused pass."""
+    In three passes: s = b + the held neighbours' couplings for all rows (independent
+    rows: vectorised), then the elimination y_r = Dp_r⁻¹ s_r + M_r y_before and the back
+    substitution, which carry the previous row in registers (both are latency-bound; a
+    store-to-load round trip per row would lengthen them) and read each row's record of
+    factors at one address."""
     m, n = C.shape
     j = c // 2
     fj = f[j]
@@ -395,62 +396,33 @@ def _relax_strip(C, S, E, SE, NE, f, b, x, c, y0, y1, fresh=False):
         if n > 1:
             y1[0] += SEr[0] * xr[1]
             y1[n - 1] += Er[n - 1] * xr[n - 1] + NEr[n - 1] * xr[n - 2]
-    a00 = fj[0]
-    a01 = fj[1]
-    a11 = fj[2]
-    for r in range(n):
-        s0 = y0[r]
-        s1 = y1[r]
-        y0[r] = a00[r] * s0 + a01[r] * s1
-        y1[r] = a01[r] * s0 + a11[r] * s1
-    m00 = fj[3]
-    m01 = fj[4]
-    m10 = fj[5]
-    m11 = fj[6]
-    g00 = fj[7]
-    g01 = fj[8]
-    g10 = fj[9]
-    g11 = fj[10]
     x0 = x[c]
     x1 = x[c + 1]
-    if j % 2 == 0:  # LU: eliminate downwards, substitute upwards
-        p0 = y0[0]  # M_0 = 0
-        p1 = y1[0]
-        for r in range(1, n):
-            q0 = y0[r] + m00[r] * p0 + m01[r] * p1
-            q1 = y1[r] + m10[r] * p0 + m11[r] * p1
-            y0[r] = q0
-            y1[r] = q1
-            p0 = q0
-            p1 = q1
-        x0[n - 1] = p0
-        x1[n - 1] = p1
-        for r in range(n - 2, -1, -1):
-            q0 = y0[r] - g00[r] * p0 - g01[r] * p1
-            q1 = y1[r] - g10[r] * p0 - g11[r] * p1
-            x0[r] = q0
-            x1[r] = q1
-            p0 = q0
-            p1 = q1
-    else:  # UL: the mirror image
-        p0 = y0[n - 1]
-        p1 = y1[n - 1]
-        for r in range(n - 2, -1, -1):
-            q0 = y0[r] + m00[r] * p0 + m01[r] * p1
-            q1 = y1[r] + m10[r] * p0 + m11[r] * p1
-            y0[r] = q0
-            y1[r] = q1
-            p0 = q0
-            p1 = q1
-        x0[0] = p0
-        x1[0] = p1
-        for r in range(1, n):
-            q0 = y0[r] - g00[r] * p0 - g01[r] * p1
-            q1 = y1[r] - g10[r] * p0 - g11[r] * p1
-            x0[r] = q0
-            x1[r] = q1
-            p0 = q0
-            p1 = q1
+    down = j % 2 == 0  # LU: eliminate downwards, substitute upwards; UL: the mirror image
+    r = 0 if down else n - 1
+    step = 1 if down else -1
+    fr = fj[r]
+    p0 = fr[0] * y0[r] + fr[1] * y1[r]  # M = 0 on the first row eliminated
+    p1 = fr[1] * y0[r] + fr[2] * y1[r]
+    y0[r] = p0
+    y1[r] = p1
+    for _ in range(n - 1):
+        r += step
+        fr = fj[r]
+        s0 = y0[r]
+        s1 = y1[r]
+        p0, p1 = (fr[0] * s0 + fr[1] * s1 + fr[3] * p0 + fr[4] * p1,
+                  fr[1] * s0 + fr[2] * s1 + fr[5] * p0 + fr[6] * p1)
+        y0[r] = p0
+        y1[r] = p1
+    x0[r] = p0
+    x1[r] = p1
+    for _ in range(n - 1):
+        r -= step
+        fr = fj[r]
+        p0, p1 = y0[r] - fr[7] * p0 - fr[8] * p1, y1[r] - fr[9] * p0 - fr[10] * p1
+        x0[r] = p0
+        x1[r] = p1
 
 
 @njit(cache=True)
@@ -524,16 +496,14 @@ def relax_strips_corrected(C, S, E, SE, NE, cp, inv, f, b, x, xc, pw, pe, add, y
 
 
 @njit(cache=True, fastmath={"contract"})  # fused multiply-adds
-def _strip_rhs(C, S, E, SE, NE, f, b, x, c, t0, t1, right):
-    """t = Dp⁻¹ s for strip (c, c+1), s = b plus the right neighbour's coupling (if
-    right); the left neighbour's is added during the elimination (relax_strips_wave)."""
-    n = C.shape[1]
-    fj = f[c // 2]
-    a00 = fj[0]
-    a01 = fj[1]
-    a11 = fj[2]
+def _strip_rhs(E, SE, NE, b, x, c, t0, t1, right):
+    """s = b plus the right neighbour's coupling (if right) for strip (c, c+1), into
+    t0, t1; the left neighbour's is added during the elimination (relax_strips_wave)."""
+    n = b.shape[1]
     b0 = b[c]
     b1 = b[c + 1]
+    for r in range(n):
+        t0[r] = b0[r]
     if right:
         xr = x[c + 2]
         Er = E[c + 1]
@@ -548,85 +518,59 @@ def _strip_rhs(C, S, E, SE, NE, f, b, x, c, t0, t1, right):
     else:
         for r in range(n):
             t1[r] = b1[r]
-    for r in range(n):
-        s0 = b0[r]
-        s1 = t1[r]
-        t0[r] = a00[r] * s0 + a01[r] * s1
-        t1[r] = a01[r] * s0 + a11[r] * s1
 
 
 @njit(cache=True, fastmath={"contract"})
-def _eliminate_first(f, t0, t1, c, n):
-    """Elimination of strip (c, c+1) with no left neighbour (c = 0: LU, downwards)."""
-    fj = f[c // 2]
-    m00 = fj[3]
-    m01 = fj[4]
-    m10 = fj[5]
-    m11 = fj[6]
-    p0 = t0[0]
-    p1 = t1[0]
+def _eliminate_first(fq, t0, t1, n):
+    """Elimination of the first strip (no left neighbour; LU, downwards): t = its s in,
+    y_r = Dp_r⁻¹ s_r + M_r y_{r−1} out."""
+    s0 = t0[0]
+    s1 = t1[0]
+    fr = fq[0]
+    q0 = fr[0] * s0 + fr[1] * s1
+    q1 = fr[1] * s0 + fr[2] * s1
+    t0[0] = q0
+    t1[0] = q1
     for r in range(1, n):
-        q0 = t0[r] + m00[r] * p0 + m01[r] * p1
-        q1 = t1[r] + m10[r] * p0 + m11[r] * p1
+        fr = fq[r]
+        s0 = t0[r]
+        s1 = t1[r]
+        q0, q1 = (fr[0] * s0 + fr[1] * s1 + fr[3] * q0 + fr[4] * q1,
+                  fr[1] * s0 + fr[2] * s1 + fr[5] * q0 + fr[6] * q1)
         t0[r] = q0
         t1[r] = q1
-        p0 = q0
-        p1 = q1
 
 
 @njit(cache=True, fastmath={"contract"})
-def _substitute_last(f, x, y0, y1, c, n):
-    """Back substitution of strip (c, c+1) alone, after its elimination."""
-    j = c // 2
-    fj = f[j]
-    g00 = fj[7]
-    g01 = fj[8]
-    g10 = fj[9]
-    g11 = fj[10]
-    x0 = x[c]
-    x1 = x[c + 1]
-    if j % 2 == 0:
-        p0 = y0[n - 1]
-        p1 = y1[n - 1]
-        x0[n - 1] = p0
-        x1[n - 1] = p1
-        for r in range(n - 2, -1, -1):
-            p0, p1 = y0[r] - g00[r] * p0 - g01[r] * p1, y1[r] - g10[r] * p0 - g11[r] * p1
-            x0[r] = p0
-            x1[r] = p1
-    else:
-        p0 = y0[0]
-        p1 = y1[0]
-        x0[0] = p0
-        x1[0] = p1
-        for r in range(1, n):
-            p0, p1 = y0[r] - g00[r] * p0 - g01[r] * p1, y1[r] - g10[r] * p0 - g11[r] * p1
-            x0[r] = p0
-            x1[r] = p1
+def _substitute_last(fp, x0, x1, y0, y1, up, n):
+    """Back substitution of the last strip alone, after its elimination (up: an LU strip,
+    substituted from the bottom row up; else UL, from the top down) into columns x0, x1."""
+    r = n - 1 if up else 0
+    step = -1 if up else 1
+    p0 = y0[r]
+    p1 = y1[r]
+    x0[r] = p0
+    x1[r] = p1
+    for _ in range(n - 1):
+        r += step
+        fr = fp[r]
+        p0, p1 = y0[r] - fr[7] * p0 - fr[8] * p1, y1[r] - fr[9] * p0 - fr[10] * p1
+        x0[r] = p0
+        x1[r] = p1
 
 
 @njit(cache=True, fastmath={"contract"})
-def _substitute_and_eliminate(E, SE, NE, f, x, yp0, yp1, yq0, yq1, c, n):
+def _substitute_and_eliminate(E, SE, NE, fp, fq, x, yp0, yp1, yq0, yq1, c, n):
     """Strip P = (c−2, c−1)'s back substitution overlapped with strip Q = (c, c+1)'s
     elimination, which reads P's new column c−1 (in registers, as it is formed). P was
     eliminated in the opposite direction to Q (strip_factor_into), so both recurrences
     run the same way, two independent chains at once: Q at row r needs P's rows r−1 … r+1,
-    i.e. P one row ahead. yq: Q's Dp⁻¹ s without the left coupling (_strip_rhs). The two
-    directions are written out (measured: one loop with the direction as a runtime step
-    took 1.66x the time)."""
-    zero = np.float32(0.0)  # float32 arrays: float32 arithmetic (numba unifies it with float64 ones)
-    fp = f[c // 2 - 1]
-    fq = f[c // 2]
-    g00 = fp[7]
-    g01 = fp[8]
-    g10 = fp[9]
-    g11 = fp[10]
-    a00 = fq[0]
-    a01 = fq[1]
-    m00 = fq[3]
-    m01 = fq[4]
-    m10 = fq[5]
-    m11 = fq[6]
+    i.e. P one row ahead. yq: Q's s without the left coupling (_strip_rhs); fp, fq: the
+    strips' factors, one record per row (a pointer each: the loop's ~12 streams then fit
+    the registers; with a pointer per coefficient they spilled, measured: the sweep 0.7–0.8×).
+    The first and last rows are peeled off, so the loop has no branch. Needs n ≥ 2. The
+    two directions are written out (measured: one loop with the direction as a runtime
+    step took 1.66x the time)."""
     xp0 = x[c - 2]
     xp1 = x[c - 1]
     El = E[c - 1]
@@ -638,60 +582,88 @@ def _substitute_and_eliminate(E, SE, NE, f, x, yp0, yp1, yq0, yq1, c, n):
         xp0[n - 1] = p0
         xp1[n - 1] = p1
         cur = p1  # column c−1 at row r
-        old = zero  # … at row r + 1
-        q0 = q1 = zero
-        for r in range(n - 1, -1, -1):
-            left = El[r] * cur + old * (NEl[r + 1] if r < n - 1 else zero)
-            new = zero
-            if r > 0:  # P's row r − 1
-                p0, p1 = yp0[r - 1] - g00[r - 1] * p0 - g01[r - 1] * p1, yp1[r - 1] - g10[r - 1] * p0 - g11[r - 1] * p1
-                xp0[r - 1] = p0
-                xp1[r - 1] = p1
-                new = p1
-                left += SEl[r - 1] * new
-            t0 = yq0[r] + a00[r] * left
-            t1 = yq1[r] + a01[r] * left
-            if r < n - 1:
-                t0 = t0 + m00[r] * q0  # one multiply-add after another: two deep on q
-                t0 = t0 + m01[r] * q1
-                t1 = t1 + m10[r] * q0
-                t1 = t1 + m11[r] * q1
+        fr = fp[n - 2]  # P's row n − 2, for Q's row n − 1 (the first it eliminates: M = 0)
+        p0, p1 = yp0[n - 2] - fr[7] * p0 - fr[8] * p1, yp1[n - 2] - fr[9] * p0 - fr[10] * p1
+        xp0[n - 2] = p0
+        xp1[n - 2] = p1
+        s0 = yq0[n - 1] + El[n - 1] * cur + SEl[n - 2] * p1
+        s1 = yq1[n - 1]
+        g = fq[n - 1]
+        q0 = g[0] * s0 + g[1] * s1
+        q1 = g[1] * s0 + g[2] * s1
+        yq0[n - 1] = q0
+        yq1[n - 1] = q1
+        old = cur  # … at row r + 1
+        cur = p1
+        for r in range(n - 2, 0, -1):
+            fr = fp[r - 1]  # P's row r − 1
+            p0, p1 = yp0[r - 1] - fr[7] * p0 - fr[8] * p1, yp1[r - 1] - fr[9] * p0 - fr[10] * p1
+            xp0[r - 1] = p0
+            xp1[r - 1] = p1
+            s0 = yq0[r] + El[r] * cur + NEl[r + 1] * old + SEl[r - 1] * p1
+            s1 = yq1[r]
+            g = fq[r]
+            t0 = g[0] * s0 + g[1] * s1
+            t1 = g[1] * s0 + g[2] * s1
+            t0 = t0 + g[3] * q0  # one multiply-add after another: two deep on q
+            t0 = t0 + g[4] * q1
+            t1 = t1 + g[5] * q0
+            t1 = t1 + g[6] * q1
             yq0[r] = t0
             yq1[r] = t1
             q0 = t0
             q1 = t1
             old = cur
-            cur = new
+            cur = p1
+        s0 = yq0[0] + El[0] * cur + NEl[1] * old
+        s1 = yq1[0]
+        g = fq[0]
+        yq0[0] = g[0] * s0 + g[1] * s1 + g[3] * q0 + g[4] * q1
+        yq1[0] = g[1] * s0 + g[2] * s1 + g[5] * q0 + g[6] * q1
     else:  # P is UL (substitutes downwards), Q is LU (eliminates downwards)
         p0 = yp0[0]
         p1 = yp1[0]
         xp0[0] = p0
         xp1[0] = p1
         cur = p1  # column c−1 at row r
-        old = zero  # … at row r − 1
-        q0 = q1 = zero
-        for r in range(n):
-            left = El[r] * cur + old * (SEl[r - 1] if r > 0 else zero)
-            new = zero
-            if r < n - 1:  # P's row r + 1
-                p0, p1 = yp0[r + 1] - g00[r + 1] * p0 - g01[r + 1] * p1, yp1[r + 1] - g10[r + 1] * p0 - g11[r + 1] * p1
-                xp0[r + 1] = p0
-                xp1[r + 1] = p1
-                new = p1
-                left += NEl[r + 1] * new
-            t0 = yq0[r] + a00[r] * left
-            t1 = yq1[r] + a01[r] * left
-            if r > 0:
-                t0 = t0 + m00[r] * q0  # one multiply-add after another: two deep on q
-                t0 = t0 + m01[r] * q1
-                t1 = t1 + m10[r] * q0
-                t1 = t1 + m11[r] * q1
+        fr = fp[1]  # P's row 1, for Q's row 0
+        p0, p1 = yp0[1] - fr[7] * p0 - fr[8] * p1, yp1[1] - fr[9] * p0 - fr[10] * p1
+        xp0[1] = p0
+        xp1[1] = p1
+        s0 = yq0[0] + El[0] * cur + NEl[1] * p1
+        s1 = yq1[0]
+        g = fq[0]
+        q0 = g[0] * s0 + g[1] * s1
+        q1 = g[1] * s0 + g[2] * s1
+        yq0[0] = q0
+        yq1[0] = q1
+        old = cur  # … at row r − 1
+        cur = p1
+        for r in range(1, n - 1):
+            fr = fp[r + 1]  # P's row r + 1
+            p0, p1 = yp0[r + 1] - fr[7] * p0 - fr[8] * p1, yp1[r + 1] - fr[9] * p0 - fr[10] * p1
+            xp0[r + 1] = p0
+            xp1[r + 1] = p1
+            s0 = yq0[r] + El[r] * cur + SEl[r - 1] * old + NEl[r + 1] * p1
+            s1 = yq1[r]
+            g = fq[r]
+            t0 = g[0] * s0 + g[1] * s1
+            t1 = g[1] * s0 + g[2] * s1
+            t0 = t0 + g[3] * q0  # one multiply-add after another: two deep on q
+            t0 = t0 + g[4] * q1
+            t1 = t1 + g[5] * q0
+            t1 = t1 + g[6] * q1
             yq0[r] = t0
             yq1[r] = t1
             q0 = t0
             q1 = t1
             old = cur
-            cur = new
+            cur = p1
+        s0 = yq0[n - 1] + El[n - 1] * cur + SEl[n - 2] * old
+        s1 = yq1[n - 1]
+        g = fq[n - 1]
+        yq0[n - 1] = g[0] * s0 + g[1] * s1 + g[3] * q0 + g[4] * q1
+        yq1[n - 1] = g[1] * s0 + g[2] * s1 + g[5] * q0 + g[6] * q1
 
 
 @njit(cache=True)
@@ -719,17 +691,22 @@ def relax_strips_wave(C, S, E, SE, NE, cp, inv, f, b, x, xc, add, y0, y1):
         if c + 2 < m:
             for r in range(n):
                 x[c + 2, r] = x[c + 2, r] + xc[j + 1, r] if add else xc[j + 1, r]
+        if n < 2:  # no row to overlap: strip by strip
+            _relax_strip(C, S, E, SE, NE, f, b, x, c, y0, y1)
+            continue
         o = (j % 2) * n
         t0 = y0[o:o + n]
         t1 = y1[o:o + n]
-        _strip_rhs(C, S, E, SE, NE, f, b, x, c, t0, t1, c + 2 < m)
+        _strip_rhs(E, SE, NE, b, x, c, t0, t1, c + 2 < m)
         if j == 0:
-            _eliminate_first(f, t0, t1, c, n)
+            _eliminate_first(f[0], t0, t1, n)
         else:
             op = n - o
-            _substitute_and_eliminate(E, SE, NE, f, x, y0[op:op + n], y1[op:op + n], t0, t1, c, n)
-    o = ((nb - 1) % 2) * n
-    _substitute_last(f, x, y0[o:o + n], y1[o:o + n], 2 * (nb - 1), n)
+            _substitute_and_eliminate(E, SE, NE, f[j - 1], f[j], x, y0[op:op + n], y1[op:op + n], t0, t1, c, n)
+    if n >= 2:
+        o = ((nb - 1) % 2) * n
+        c = 2 * (nb - 1)
+        _substitute_last(f[nb - 1], x[c], x[c + 1], y0[o:o + n], y1[o:o + n], (nb - 1) % 2 == 0, n)
     if m % 2 == 1:
         _relax_column(C, S, E, SE, NE, cp, inv, b, x, m - 1, y0)
 
@@ -1692,7 +1669,7 @@ class Workspace:
                 lists[k].append(arena.take((mk, n), dtype, zero=True))
             lists["cp"].append(arena.take(n, dtype, zero=True))
             lists["inv"].append(arena.take(n, dtype, zero=True))
-            lists["f"].append(arena.take((max(mk // 2, 1), STRIP_RECORD, n), dtype, zero=True))
+            lists["f"].append(arena.take((max(mk // 2, 1), n, STRIP_RECORD), dtype, zero=True))
         self.lists = lists
         # the seed weights of the first and last rows: with them the outer iteration applies
         # the finest level's stencil (in the hierarchy's dtype) in Laplacian form, apply_fine
