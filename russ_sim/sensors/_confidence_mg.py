@@ -1624,6 +1624,113 @@ def cluster_correct(E, SE, NE, z, xc, first, rows, m0, m1, invd0, invd1, g0, par
     return _dots(z, u, v)
 
 
+# --- the outer iteration: flexible CG, compiled whole -------------------------------------
+
+@njit(cache=True, fastmath={"reassoc"})  # a reduction: reassoc lets it vectorise
+def _dot(a, b):
+    s = 0.0
+    for i in range(a.shape[0]):
+        for j in range(a.shape[1]):
+            s += a[i, j] * b[i, j]
+    return s
+
+
+@njit(cache=True, fastmath={"reassoc"})  # a reduction: reassoc lets it vectorise
+def _cg_start(b, x, r):
+    """x = 0, r = b (in r's dtype); returns b·b (one pass)."""
+    s = 0.0
+    for i in range(b.shape[0]):
+        for j in range(b.shape[1]):
+            v = b[i, j]
+            x[i, j] = 0.0
+            r[i, j] = v
+            s += v * v
+    return s
+
+
+@njit(cache=True, fastmath={"reassoc"})  # a reduction: reassoc lets it vectorise
+def _cg_update(step, p, Ap, x, r):
+    """x += step·p, r −= step·Ap; returns r·r (one pass)."""
+    s = 0.0
+    for i in range(x.shape[0]):
+        for j in range(x.shape[1]):
+            x[i, j] += step * p[i, j]
+            v = r[i, j] - step * Ap[i, j]
+            r[i, j] = v
+            s += v * v
+    return s
+
+
+@njit(cache=True)
+def _xpay(x, beta, p):
+    for i in range(x.shape[0]):
+        for j in range(x.shape[1]):
+            p[i, j] = x[i, j] + beta * p[i, j]
+
+
+@njit(cache=True)
+def _precondition(Cs, Ss, Es, SEs, NEs, cps, invs, fs, pws, pes, bs, xs, c1, v1, d1, w1, rt1, c2, v2, d2, w2, rt2,
+                  r, z, y0, y1, pre, clusters, cl_idx, cl_val, n0, n1, u, v):
+    """z = the K-cycle of r (k12_cycle; on fewer than four levels, a V-cycle; pre: of
+    V(1,1) cycles), then the cluster corrections (if clusters: cluster_correct, which
+    needs V(0,1) cycles); returns (z·u, z·v)."""
+    nl = len(Cs)
+    if nl >= 4:
+        k12_cycle(Cs, Ss, Es, SEs, NEs, cps, invs, fs, pws, pes, bs, xs, c1, v1, d1, w1, rt1, c2, v2, d2, w2, rt2,
+                  r, z, y0, y1, pre)
+    else:
+        _v_cycle(Cs, Ss, Es, SEs, NEs, cps, invs, fs, pws, pes, bs, xs, 0, r, z, y0, y1, pre)
+    if not clusters or pre or nl < 2:
+        return _dots(z, u, v)
+    first, rows, m0, m1, parent0 = cl_idx
+    invd0, invd1, g0, rho0, rho1 = cl_val
+    return cluster_correct(Es[0], SEs[0], NEs[0], z, xs[1], first, rows, m0, m1, invd0, invd1, g0, parent0, n0, n1,
+                           rho0, rho1, u, v)
+
+
+@njit(cache=True)
+def fcg(Cs, Ss, Es, SEs, NEs, cps, invs, fs, pws, pes, bs, xs, c1, v1, d1, w1, rt1, c2, v2, d2, w2, rt2,
+        G, b, r, z, p, Ap, x, y0, y1, pre, clusters, cl_idx, cl_val, n0, n1, warm, tol, max_iterations):
+    """Flexible (Polak–Ribière) CG on the fine operator in Laplacian form (apply_fine: the
+    finest stencil Ss[0] … NEs[0] and the seed weights G), preconditioned by _precondition,
+    from x = 0 or (warm) from the x given, until ‖r‖ ≤ tol·‖b‖. Returns the iteration
+    count, −1 if not converged in max_iterations. One compiled call per solve: the loop's
+    dozens of calls from Python and their argument tuples had cost ~1 ms a frame
+    (interpreter, dispatch, garbage collection; measured by sampling)."""
+    cast = np.empty(1, x.dtype)  # the updates' coefficients in the vectors' dtype: no conversions in their passes
+    S, E, SE, NE = Ss[0], Es[0], SEs[0], NEs[0]
+    if warm:  # the cycle has no pre-smoothing: take the start's rough error off first
+        bb = _dot(b, b)
+        relax_strips(Cs[0], S, E, SE, NE, cps[0], invs[0], fs[0], b, x, False, y0, y1)
+        residual_fine(S, E, SE, NE, G, b, x, r)
+        rr = _dot(r, r)
+    else:
+        bb = _cg_start(b, x, r)
+        rr = bb
+    stop = tol * tol * bb
+    if rr <= stop:
+        return 0
+    rz = _precondition(Cs, Ss, Es, SEs, NEs, cps, invs, fs, pws, pes, bs, xs, c1, v1, d1, w1, rt1,
+                       c2, v2, d2, w2, rt2, r, z, y0, y1, pre, clusters, cl_idx, cl_val, n0, n1, r, r)[0]
+    p[:] = z
+    iterations = 0
+    while True:
+        step = rz / apply_fine(S, E, SE, NE, G, p, Ap)
+        cast[0] = step
+        rr = _cg_update(cast[0], p, Ap, x, r)
+        iterations += 1
+        if rr <= stop:
+            return iterations
+        if iterations == max_iterations:
+            return -1
+        rz_new, z_ap = _precondition(Cs, Ss, Es, SEs, NEs, cps, invs, fs, pws, pes, bs, xs, c1, v1, d1, w1, rt1,
+                                     c2, v2, d2, w2, rt2, r, z, y0, y1, pre, clusters, cl_idx, cl_val, n0, n1, r, Ap)
+        # β = z·(r_new − r_old)/rz_old, r_old − r_new = step·Ap
+        cast[0] = -step * z_ap / rz
+        _xpay(z, cast[0], p)  # p = z + β p
+        rz = rz_new
+
+
 class _Arena:
     """Arrays carved from large buffers (a new one when the current is full). numpy asks
     the kernel for transparent huge pages on buffers of 4 MiB and more (madvise), so a
@@ -1756,6 +1863,23 @@ class Hierarchy:
         return cluster_correct(L["E"][0], L["SE"][0], L["NE"][0], z, L["x"][1], ws.first, ws.rows, ws.m0, ws.m1,
                                ws.invd0, ws.invd1, ws.g0, ws.parent0, ws.n_clusters[0], ws.n_clusters[1], ws.rho0,
                                ws.rho1, u, v)
+
+    def solve(self, b: np.ndarray, r: np.ndarray, z: np.ndarray, p: np.ndarray, Ap: np.ndarray, x: np.ndarray,
+              tol: float, warm: bool = False, max_iterations: int = 200, pre: bool = False) -> int:
+        """x ≈ A⁻¹ b for the finest level (A in Laplacian form: apply_fine) by flexible CG
+        preconditioned by the K-cycle and the cluster corrections (fcg, one compiled call),
+        from x = 0 or (warm) the x given; r, z, p, Ap: scratch of x's shape and dtype.
+        pre: V(1,1) cycles and no clusters (tight tolerances). Returns the iteration
+        count, −1 if ‖b − A x‖ ≤ tol·‖b‖ was not reached in max_iterations."""
+        ws, L = self.ws, self.ws.lists
+        nl = len(self.levels)
+        k1 = ws.kscratch(1) if nl >= 4 else (L["x"][0],) * 5  # (unused below four levels)
+        k2 = ws.kscratch(2) if nl >= 4 else (L["x"][0],) * 5
+        n0, n1 = ws.n_clusters
+        return fcg(L["C"], L["S"], L["E"], L["SE"], L["NE"], L["cp"], L["inv"], L["f"], L["pw"], L["pe"], L["b"],
+                   L["x"], *k1, *k2, ws.ground, b, r, z, p, Ap, x, ws.y0, ws.y1, pre, self.clusters,
+                   (ws.first, ws.rows, ws.m0, ws.m1, ws.parent0), (ws.invd0, ws.invd1, ws.g0, ws.rho0, ws.rho1),
+                   n0, n1, warm, tol, max_iterations)
 
     def smooth(self, b: np.ndarray, x: np.ndarray, reverse: bool = False) -> None:
         """One block Gauss–Seidel strip sweep on the finest level, in place."""

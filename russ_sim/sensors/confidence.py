@@ -243,80 +243,22 @@ def _compiled_image(a: np.ndarray) -> np.ndarray:
     return np.ascontiguousarray(a, dtype=np.float64)
 
 
-def _pcg(ws: mg.Workspace, tol: float, x0: np.ndarray | None, k_levels: tuple | None = None) -> tuple[np.ndarray, int]:
+def _pcg(ws: mg.Workspace, tol: float, x0: np.ndarray | None) -> tuple[np.ndarray, int]:
     """Flexible CG on the workspace's fine stencil, preconditioned by one K-cycle and the
-    cluster corrections per iteration (see mg.Hierarchy.k_cycle_into, correct_clusters).
-    Returns x (rows × columns: the transpose of the workspace's iterate, valid until the
-    next solve of this shape) and the iteration count (−1: not converged).
-    The convergence test comes right after the update, so no cycle is spent on a
-    preconditioned residual that would not be used."""
-    k_levels = mg.K_LEVELS if k_levels is None else k_levels
+    cluster corrections per iteration (mg.Hierarchy.solve). Returns x (rows × columns: the
+    transpose of the workspace's iterate, valid until the next solve of this shape) and
+    the iteration count (−1: not converged)."""
     C, S, E, SE, NE, b = ws.fine()
     pre = tol < SYMMETRIC_BELOW
     hierarchy = mg.Hierarchy(C, S, E, SE, NE, workspace=ws, clusters=not pre)
     r, z, p, Ap, x = ws.outer(np.float64 if pre else OUTER_DTYPE)  # x: valid until the next solve here
-    scalar = x.dtype.type  # the updates' coefficients in the vectors' dtype: no conversions in their passes
-    bb = _dot(b, b)
-    stop = tol * tol * bb
-    if x0 is None:
-        x[:] = 0.0
-        r[:] = b
-        rr = bb
-    else:  # the cycle has no pre-smoothing: take the start's rough error off first
+    if x0 is not None:
         x[:] = x0.T
-        hierarchy.smooth(b, x)
-        mg.residual_fine(S, E, SE, NE, ws.ground, b, x, r)
-        rr = _dot(r, r)
-    if rr <= stop:
-        return x.T, 0
-    hierarchy.k_cycle_into(r, z, k_levels, pre)
-    rz = hierarchy.correct_clusters(z, r, r)[0]
-    p[:] = z
-    iterations = 0
-    while True:
-        step = rz / mg.apply_fine(S, E, SE, NE, ws.ground, p, Ap)
-        rr = _cg_update(scalar(step), p, Ap, x, r)
-        iterations += 1
-        if rr <= stop:
-            return x.T, iterations
-        if iterations == MAX_ITERATIONS:
-            warnings.warn(f"confidence_map: fast solver did not reach tol={tol} in {MAX_ITERATIONS} iterations; "
-                          "used the exact solve", RuntimeWarning, stacklevel=4)
-            return x.T, -1
-        hierarchy.k_cycle_into(r, z, k_levels, pre)
-        rz_new, z_ap = hierarchy.correct_clusters(z, r, Ap)
-        # flexible (Polak–Ribière) β = z·(r_new − r_old)/rz_old, r_old − r_new = step·Ap
-        _xpay(z, scalar(-step * z_ap / rz), p)  # p = z + β p
-        rz = rz_new
-
-
-@njit(cache=True, fastmath={"reassoc"})  # a reduction: reassoc lets it vectorise
-def _dot(a, b):
-    s = 0.0
-    for i in range(a.shape[0]):
-        for j in range(a.shape[1]):
-            s += a[i, j] * b[i, j]
-    return s
-
-
-@njit(cache=True, fastmath={"reassoc"})  # a reduction: reassoc lets it vectorise
-def _cg_update(step, p, Ap, x, r):
-    """x += step·p, r −= step·Ap; returns r·r (one pass)."""
-    s = 0.0
-    for i in range(x.shape[0]):
-        for j in range(x.shape[1]):
-            x[i, j] += step * p[i, j]
-            v = r[i, j] - step * Ap[i, j]
-            r[i, j] = v
-            s += v * v
-    return s
-
-
-@njit(cache=True)
-def _xpay(x, beta, p):
-    for i in range(x.shape[0]):
-        for j in range(x.shape[1]):
-            p[i, j] = x[i, j] + beta * p[i, j]
+    iterations = hierarchy.solve(b, r, z, p, Ap, x, tol, warm=x0 is not None, max_iterations=MAX_ITERATIONS, pre=pre)
+    if iterations < 0:
+        warnings.warn(f"confidence_map: fast solver did not reach tol={tol} in {MAX_ITERATIONS} iterations; "
+                      "used the exact solve", RuntimeWarning, stacklevel=4)
+    return x.T, iterations
 
 
 class CorrectionAngle(NamedTuple):
