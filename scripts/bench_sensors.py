@@ -53,6 +53,25 @@ def _interleaved_ms(fns, rounds: int) -> list[np.ndarray]:
     return [np.array(v) * 1e3 for v in t]
 
 
+def _contention_probe():
+    """A machine-speed reference timed with the maps: a sum over 16 KB (L1-resident), 2000
+    times, ~0.43 ms on a quiet core of this VM. Its time doubles in the VM's phases when a
+    neighbour shares the physical core (L1/L2 throughput halves; measured), which slow the
+    confidence map ~1.5x: the bench prints the map's time in quiet and contended rounds."""
+    from numba import njit
+
+    @njit(cache=True, fastmath=True)
+    def l1_sum(a, reps):
+        s = 0.0
+        for _ in range(reps):
+            for i in range(a.size):
+                s += a[i]
+        return s
+
+    a = np.ones(4096, np.float32)
+    return lambda: l1_sum(a, 2000)
+
+
 def _summary(t: np.ndarray) -> tuple[float, float, float]:
     return float(np.median(t)), float(np.percentile(t, 90) - np.percentile(t, 10)), float(t.min())
 
@@ -115,7 +134,8 @@ def main() -> int:
     conf = {}
     frames = [("twin", twin, None)] + [(f"twin{i + 2}", img, None) for i, (_, img) in enumerate(more_twins)]
     frames.append(("shadow", img1, img0))
-    fast_t = _interleaved_ms([lambda img=img: confidence_map(img, method="fast") for _, img, _ in frames], reps)
+    probe_t, *fast_t = _interleaved_ms(
+        [_contention_probe()] + [lambda img=img: confidence_map(img, method="fast") for _, img, _ in frames], reps)
     for (name, img, prev), t in zip(frames, fast_t):
         exact = confidence_map(img, method="exact")
         entry = {"exact_ms": _median_ms(lambda img=img: confidence_map(img, method="exact"), reps_exact),
@@ -134,6 +154,14 @@ def main() -> int:
     twin_t = np.concatenate(fast_t[:-1])
     res["confidence_fast_twin_all_ms"] = {"median": float(np.median(twin_t)), "p10": float(np.percentile(twin_t, 10)),
                                           "p90": float(np.percentile(twin_t, 90)), "calls": int(twin_t.size)}
+    # rounds whose probe ran ≥ 1.3x its quietest time: a neighbour on the core
+    contended = probe_t >= 1.3 * probe_t.min()
+    by_round = np.stack(fast_t[:-1], axis=1)  # rounds × twin frames
+    res["contention_probe_ms"] = {"median": float(np.median(probe_t)), "best": float(probe_t.min()),
+                                  "contended_rounds": int(contended.sum()), "rounds": int(contended.size)}
+    for key, sel in (("quiet", ~contended), ("contended", contended)):
+        if sel.any():
+            res[f"confidence_fast_twin_{key}_ms"] = float(np.median(by_round[sel]))
     print(f"Sensors at default settings (median of {args.frames} frames, and the best frame)")
     print(f"  RGB-D {cfg.width}x{cfg.height} capture (layered render + depth model + noise): "
           f"{res['rgbd_capture_ms'][0]:.1f} ms (best {res['rgbd_capture_ms'][2]:.1f})   goal ≤ 25 ms")
@@ -158,6 +186,11 @@ def main() -> int:
     a = res["confidence_fast_twin_all_ms"]
     print(f"    all {a['calls']} fast calls on the twin frames: median {a['median']:.0f} ms "
           f"(p10 {a['p10']:.0f}, p90 {a['p90']:.0f})   goal ≤ 50 ms")
+    c = res["contention_probe_ms"]
+    split = "; ".join(f"{key} rounds {res[f'confidence_fast_twin_{key}_ms']:.0f} ms" for key in ("quiet", "contended")
+                      if f"confidence_fast_twin_{key}_ms" in res)
+    print(f"    VM contention probe (L1-resident sum, timed in each round): median {c['median']:.2f} ms, best "
+          f"{c['best']:.2f}; {c['contended_rounds']} of {c['rounds']} rounds contended (≥ 1.3x best); twin map: {split}")
     if args.out:
         out = {"figures_ms": res, "settings": {"camera": cfg.__dict__},
                "machine": {"cpu_count": os.cpu_count(), "platform": platform.platform(), "mujoco": mujoco.__version__}}

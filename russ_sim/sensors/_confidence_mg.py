@@ -50,7 +50,16 @@ below (Dendy's black-box idea, coarsened in x only) is O(N) in setup and cycle.
     mean 0.014 / max 0.127); its dot products are summed in float64. Its vectors are
     float32 at the map's tolerances (Workspace.outer; measured on the 84 frames: the same worst mean
     and max error to 1e-4 as float64 vectors, at 0.92x the time per frame) and float64
-    below 1e-6, where float32's rounding (~1e-7 of the residual) would stall CG.
+    below 1e-6, where float32's rounding (~1e-7 of the residual) would stall CG. The
+    strip factors are stored one record of eleven per block row (f[strip, row, :]), so
+    the sweep's recurrence reads a row's factors at one address: with a pointer per
+    coefficient its ~20 streams had spilled out of the registers (sweeps 0.7–0.8×, whole
+    map 0.85×, measured alternating);
+  * what the time goes to: this VM has phases in which a neighbour on the same physical
+    core halves the throughput of L1/L2-resident code while latency-bound chains and
+    DRAM streams keep their speed (measured with probes interleaved with the map); the
+    map then takes ~1.5× its time, so the kernels are written for fewer instructions
+    rather than fewer bytes.
 
 Measured on 84 twin B-mode frames (550×375; probe pressed at random points along and
 across the arm, 1–8 N, tilted up to ±0.25 rad, i.e. partly uncoupled with shadows),
