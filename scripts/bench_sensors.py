@@ -1,6 +1,10 @@
 """Sensor timings at the default settings: ms per frame, median of repeated frames.
 
-    python scripts/bench_sensors.py [--frames 30] [--out FILE.json]
+    python scripts/bench_sensors.py [--frames 30] [--out FILE.json] [--phase-minutes M]
+
+--phase-minutes M: afterwards, call the four twin frames' fast maps in turn for M minutes,
+each round with the contention probe, and print the map's time in quiet, contended and
+heavily contended rounds (this VM's speed comes in phases; one run samples few of them).
 
 Runs on this machine with its default thread settings; figures come with the settings
 and machine they were taken on.
@@ -72,6 +76,40 @@ def _contention_probe():
     return lambda: l1_sum(a, 2000)
 
 
+def _phases(probe, images, confidence_map, minutes: float) -> dict:
+    """The fast map of each image in turn, each round after the probe, for `minutes`;
+    the calls grouped by their round's probe time against the quietest: quiet (< 1.25x),
+    contended (1.25–2.25x), heavy (≥ 2.25x). Prints and returns the groups' figures."""
+    probe()
+    for img in images:
+        confidence_map(img)
+    p, t = [], []
+    end = time.perf_counter() + 60.0 * minutes
+    while time.perf_counter() < end:
+        t0 = time.perf_counter()
+        probe()
+        p.append(time.perf_counter() - t0)
+        for img in images:
+            t0 = time.perf_counter()
+            confidence_map(img)
+            t.append(time.perf_counter() - t0)
+    ratio = np.repeat(np.array(p) / min(p), len(images))
+    t = np.array(t) * 1e3
+    out = {"calls": int(t.size), "over_50ms_share": float(np.mean(t > 50.0)), "median": float(np.median(t))}
+    print(f"  confidence map, {minutes:g} min of twin frames in turn ({t.size} calls): median {out['median']:.1f} ms, "
+          f"{100 * out['over_50ms_share']:.1f} % of the calls over 50 ms; by the round's contention probe:")
+    groups = (("quiet", "< 1.25x", ratio < 1.25), ("contended", "1.25-2.25x", (ratio >= 1.25) & (ratio < 2.25)),
+              ("heavy", ">= 2.25x", ratio >= 2.25))
+    for key, band, sel in groups:
+        if sel.any():
+            v = t[sel]
+            out[key] = {"calls": int(sel.sum()), "median": float(np.median(v)), "p90": float(np.percentile(v, 90)),
+                        "max": float(v.max())}
+            print(f"    {key:9s} ({band} the quietest probe): {sel.sum()} calls, median {np.median(v):.1f} ms, p90 "
+                  f"{np.percentile(v, 90):.1f}, max {v.max():.1f}")
+    return out
+
+
 def _summary(t: np.ndarray) -> tuple[float, float, float]:
     return float(np.median(t)), float(np.percentile(t, 90) - np.percentile(t, 10)), float(t.min())
 
@@ -80,9 +118,13 @@ def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--frames", type=int, default=30, help="frames timed per figure (default 30)")
     ap.add_argument("--out", type=Path, default=None, help="also write the figures as JSON")
+    ap.add_argument("--phase-minutes", type=float, default=0.0,
+                    help="then time the twin frames' fast maps in turn for this long, split by the contention probe")
     args = ap.parse_args()
     if args.frames < 1:
         ap.error("--frames must be >= 1")
+    if args.phase_minutes < 0:
+        ap.error("--phase-minutes must be >= 0")
     model = build_model()
     data = mujoco.MjData(model)
     reset_to_home(model, data)
@@ -191,6 +233,9 @@ def main() -> int:
                       if f"confidence_fast_twin_{key}_ms" in res)
     print(f"    VM contention probe (L1-resident sum, timed in each round): median {c['median']:.2f} ms, best "
           f"{c['best']:.2f}; {c['contended_rounds']} of {c['rounds']} rounds contended (≥ 1.3x best); twin map: {split}")
+    if args.phase_minutes > 0:
+        res["confidence_phases"] = _phases(_contention_probe(), [img for _, img, _ in frames[:-1]], confidence_map,
+                                           args.phase_minutes)
     if args.out:
         out = {"figures_ms": res, "settings": {"camera": cfg.__dict__},
                "machine": {"cpu_count": os.cpu_count(), "platform": platform.platform(), "mujoco": mujoco.__version__}}
