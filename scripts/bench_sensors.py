@@ -85,7 +85,7 @@ def _phases(probe, images, confidence_map, minutes: float) -> dict:
         confidence_map(img)
     p, t = [], []
     end = time.perf_counter() + 60.0 * minutes
-    while time.perf_counter() < end:
+    while time.perf_counter() < end or not p:  # at least one round
         t0 = time.perf_counter()
         probe()
         p.append(time.perf_counter() - t0)
@@ -123,8 +123,8 @@ def main() -> int:
     args = ap.parse_args()
     if args.frames < 1:
         ap.error("--frames must be >= 1")
-    if args.phase_minutes < 0:
-        ap.error("--phase-minutes must be >= 0")
+    if not (np.isfinite(args.phase_minutes) and args.phase_minutes >= 0):
+        ap.error("--phase-minutes must be a finite number >= 0")
     model = build_model()
     data = mujoco.MjData(model)
     reset_to_home(model, data)
@@ -196,8 +196,8 @@ def main() -> int:
     twin_t = np.concatenate(fast_t[:-1])
     res["confidence_fast_twin_all_ms"] = {"median": float(np.median(twin_t)), "p10": float(np.percentile(twin_t, 10)),
                                           "p90": float(np.percentile(twin_t, 90)), "calls": int(twin_t.size)}
-    # rounds whose probe ran ≥ 1.3x its quietest time: a neighbour on the core
-    contended = probe_t >= 1.3 * probe_t.min()
+    # rounds whose probe ran ≥ 1.25x its quietest time: a neighbour on the core (as _phases)
+    contended = probe_t >= 1.25 * probe_t.min()
     by_round = np.stack(fast_t[:-1], axis=1)  # rounds × twin frames
     res["contention_probe_ms"] = {"median": float(np.median(probe_t)), "best": float(probe_t.min()),
                                   "contended_rounds": int(contended.sum()), "rounds": int(contended.size)}
@@ -232,7 +232,7 @@ def main() -> int:
     split = "; ".join(f"{key} rounds {res[f'confidence_fast_twin_{key}_ms']:.0f} ms" for key in ("quiet", "contended")
                       if f"confidence_fast_twin_{key}_ms" in res)
     print(f"    VM contention probe (L1-resident sum, timed in each round): median {c['median']:.2f} ms, best "
-          f"{c['best']:.2f}; {c['contended_rounds']} of {c['rounds']} rounds contended (≥ 1.3x best); twin map: {split}")
+          f"{c['best']:.2f}; {c['contended_rounds']} of {c['rounds']} rounds contended (≥ 1.25x best); twin map: {split}")
     if args.phase_minutes > 0:
         res["confidence_phases"] = _phases(_contention_probe(), [img for _, img, _ in frames[:-1]], confidence_map,
                                            args.phase_minutes)

@@ -171,11 +171,12 @@ def test_fine_laplacian_apply_is_the_dense_matrix(H, W):
     assert np.allclose(G[:, 1], bottom, rtol=1e-12)
 
 
+@pytest.mark.parametrize("H", [12, 3, 4, 5])  # n = H − 2 rows: 10, and the short chains 1, 2, 3
 @pytest.mark.parametrize("c", [0, 2, 4])  # strips 0 and 2 are factored top-down (LU), strip 1 bottom-up (UL)
-def test_strip_relaxation_solves_its_two_columns_exactly(c):
+def test_strip_relaxation_solves_its_two_columns_exactly(c, H):
     from russ_sim.sensors import _confidence_mg as mg
 
-    C, S, E, SE, NE, b = _random_stencil(12, 7, seed=3)
+    C, S, E, SE, NE, b = _random_stencil(H, 7, seed=3)
     x = np.random.default_rng(1).normal(size=b.shape)
     f = mg.strip_factor(C, S, E, SE, NE)
     y0, y1 = np.empty(C.shape[1]), np.empty(C.shape[1])
@@ -361,6 +362,48 @@ def test_k_cycle_preconditioned_cg_reaches_the_exact_solution():
     x, iterations = _solve_fast(w, 120, 90, 1e-6, None)  # V(0,1) cycles, as the default
     assert 0 < iterations < 40
     assert np.abs(x - exact).max() < 1e-3
+
+
+@pytest.mark.parametrize("H, W", [(9, 2), (9, 3), (9, 4), (3, 6), (4, 9), (12, 17)])  # images are ≥ 3×2
+def test_compiled_cg_solves_small_grids_exactly(H, W):
+    # Hierarchy.solve (fcg) on grids of 2–6 levels (fewer than four: V-cycles instead of
+    # the K12 cycle) and 1–10 rows, against SuperLU, from a cold and a warm start.
+    from russ_sim.sensors.confidence import _solve_exact, _solve_fast
+
+    img = np.random.default_rng(H * W).uniform(0, 255, (H, W))
+    w = edge_weights(img)
+    exact = _solve_exact(w, H, W)
+    for tol in (1e-10, 1e-6):  # float64 V(1,1) cycles, float32 V(0,1) cycles with clusters
+        x, iterations = _solve_fast(w, H, W, tol, None)
+        assert iterations > 0 or np.abs(exact).max() == 0
+        assert np.abs(x - exact).max() < (1e-7 if tol < 1e-6 else 1e-3)
+    x, iterations = _solve_fast(w, H, W, 1e-10, np.clip(exact + 0.01, 0, 1))
+    assert iterations >= 0 and np.abs(x - exact).max() < 1e-7
+
+
+def test_compiled_cg_reports_no_convergence_and_the_map_falls_back_to_exact(monkeypatch):
+    from russ_sim.sensors import _confidence_mg as mg
+    from russ_sim.sensors import confidence as cf
+
+    img = speckle_image((60, 40), seed=2, shadow_cols=8, lumen=((30, 20), 6))
+    exact = confidence_map(img, method="exact")
+    monkeypatch.setattr(cf, "MAX_ITERATIONS", 1)  # one iteration cannot reach tol 1e-5 here
+    with pytest.warns(RuntimeWarning, match="exact solve"):
+        fallback = confidence_map(img)
+    assert np.array_equal(fallback, exact)
+    # Hierarchy.solve itself: −1 after max_iterations, and clear errors for bad arguments
+    ws = cf._workspace(40, 58)
+    C, S, E, SE, NE, b = ws.fine()
+    mg.weights_stencil(edge_weights(img), C, S, E, SE, NE, b, ws.ground)
+    h = mg.Hierarchy(C, S, E, SE, NE, workspace=ws)
+    r, z, p, Ap, x = ws.outer(np.float32)
+    assert h.solve(b, r, z, p, Ap, x, 1e-5, max_iterations=1) == -1
+    with pytest.raises(ValueError, match="max_iterations"):
+        h.solve(b, r, z, p, Ap, x, 1e-5, max_iterations=0)
+    with pytest.raises(ValueError, match="fine shape"):
+        h.solve(b, r, z, p, Ap, x.T.copy(), 1e-5)
+    with pytest.raises(ValueError, match="tol"):
+        h.solve(b, r, z, p, Ap, x, float("nan"))
 
 
 @pytest.mark.parametrize("W", [10, 11])

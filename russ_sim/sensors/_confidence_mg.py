@@ -17,7 +17,7 @@ below (Dendy's black-box idea, coarsened in x only) is O(N) in setup and cycle.
   * coarse operators: Galerkin, Pᵀ A P, which keeps a 9-point stencil on every level;
   * the V-cycle is symmetric (forward strips before, backward after), so it
     preconditions conjugate gradients;
-  * the K-cycle used by the fast path (Hierarchy.k_cycle_into) replaces the coarse solves
+  * the K-cycle used by the fast path (k12_cycle, inside the compiled CG loop fcg) replaces the coarse solves
     on levels 1 and 2 by two flexible CG steps each, preconditioned by the cycle from
     that level (K_LEVELS): the coarse levels lose accuracy at every semicoarsening
     (measured: CG iterations to the error goal with an exact solve at level 1, 2, 3, 4:
@@ -65,7 +65,7 @@ Measured on 84 twin B-mode frames (550×375; probe pressed at random points alon
 across the arm, 1–8 N, tilted up to ±0.25 rad, i.e. partly uncoupled with shadows),
 against the exact map, worst frame: the previous scheme (K-cycle on level 2 only, backward
 sweeps, no clusters; tol 4e-6) took 7–12 iterations and missed the accuracy goal (max
-< 0.05) on 4 frames (max 0.062); this one takes 4–5 iterations at tol 1e-5, mean ≤ 0.0042
+< 0.05) on 4 frames (max 0.062); this one takes 4–5 iterations (3–6 at the extremes) at tol 1e-5, mean ≤ 0.0042
 / max ≤ 0.034 (a second set of 84: mean ≤ 0.0045 / max ≤ 0.048). Iterations to max < 0.035 and mean < 0.007 on the worst of 40 frames: the
 K-cycle on levels 1+2 4, on level 2 alone 7, at 1.6× the cost per cycle; without the
 clusters more than 8, with one threshold level 6. Not kept: K on levels 1+3, 1+4, 1+2+3
@@ -82,7 +82,7 @@ import numpy as np
 from numba import njit
 from numba.typed import List
 
-K_LEVELS = (1, 2)  # levels whose problem is solved by two flexible CG steps (K-cycle)
+K_LEVELS = (1, 2)  # levels whose problem is solved by two flexible CG steps (K-cycle; the fast path's k12_cycle is this)
 CLUSTER_THRESHOLDS = (2e-3, 5e-4)  # edge weights that tie a cluster, level 0 and 1 (cluster_setup)
 CLUSTER_MAX_SIZE = 2000  # nodes; larger clusters are the tissue itself, which the hierarchy handles
 
@@ -1730,7 +1730,7 @@ def fcg(Cs, Ss, Es, SEs, NEs, cps, invs, fs, pws, pes, bs, xs, c1, v1, d1, w1, r
         iterations += 1
         if rr <= stop:
             return iterations
-        if iterations == max_iterations:
+        if iterations >= max_iterations:
             return -1
         rz_new, z_ap = _precondition(Cs, Ss, Es, SEs, NEs, cps, invs, fs, pws, pes, bs, xs, c1, v1, d1, w1, rt1,
                                      c2, v2, d2, w2, rt2, r, z, y0, y1, pre, clusters, cl_idx, cl_val, n0, n1, r, Ap)
@@ -1878,8 +1878,21 @@ class Hierarchy:
         """x ≈ A⁻¹ b for the finest level (A in Laplacian form: apply_fine) by flexible CG
         preconditioned by the K-cycle and the cluster corrections (fcg, one compiled call),
         from x = 0 or (warm) the x given; r, z, p, Ap: scratch of x's shape and dtype.
-        pre: V(1,1) cycles and no clusters (tight tolerances). Returns the iteration
-        count, −1 if ‖b − A x‖ ≤ tol·‖b‖ was not reached in max_iterations."""
+        pre: V(1,1) cycles (tight tolerances), without the cluster corrections, which
+        read the residual of a cycle ending in the forward sweep (V(0,1)). Returns the
+        iteration count, −1 if ‖b − A x‖ ≤ tol·‖b‖ was not reached in max_iterations."""
+        shape = self.ws.shape
+        if b.shape != shape or b.dtype != np.float64 or not b.flags.c_contiguous:
+            raise ValueError(f"b must be a C-contiguous float64 array of the fine shape {shape}, got {b.dtype} {b.shape}")
+        for name, v in zip(("r", "z", "p", "Ap", "x"), (r, z, p, Ap, x)):
+            if v.shape != shape or v.dtype != x.dtype or v.dtype not in (np.float32, np.float64) \
+                    or not v.flags.c_contiguous:
+                raise ValueError(f"{name} must be C-contiguous, of the fine shape {shape} and x's dtype "
+                                 f"(float32 or float64), got {v.dtype} {v.shape}")
+        if not (tol > 0.0 and np.isfinite(tol)):
+            raise ValueError(f"tol must be a finite number > 0, got {tol}")
+        if max_iterations < 1:
+            raise ValueError(f"max_iterations must be >= 1, got {max_iterations}")
         ws, L = self.ws, self.ws.lists
         nl = len(self.levels)
         k1 = ws.kscratch(1) if nl >= 4 else (L["x"][0],) * 5  # (unused below four levels)

@@ -52,7 +52,7 @@ EPSILON = 1e-5  # added to every weight (reference code: 10e-6)
 MAX_ITERATIONS = 200
 TOL = 1e-5  # default stopping residual of "fast", chosen on the error vs "exact" (see above)
 SYMMETRIC_BELOW = 1e-6  # tighter tolerances: V(1,1) cycles (better asymptotic rate, see _confidence_mg)
-HIERARCHY_DTYPE = np.float32  # the preconditioner's arrays (memory-bound cycles)
+HIERARCHY_DTYPE = np.float32  # the preconditioner's arrays (half the bytes the cycles stream: 0.93x, measured)
 OUTER_DTYPE = np.float32  # the outer CG's vectors at tol ≥ SYMMETRIC_BELOW (float64 below: see _confidence_mg)
 METHODS = ("fast", "exact")
 
