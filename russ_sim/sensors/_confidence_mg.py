@@ -372,9 +372,9 @@ def _relax_strip(C, S, E, SE, NE, f, b, x, c, y0, y1, fresh=False):
 
     In three passes: s = b + the held neighbours' couplings for all rows (independent
     rows: vectorised), then the elimination y_r = Dp_r⁻¹ s_r + M_r y_before and the back
-    substitution, which carry the previous row in registers (both are latency-bound; a
-    store-to-load round trip per row would lengthen them) and read each row's record of
-    factors at one address."""
+    substitution (_eliminate, _substitute_last), which carry the previous row in
+    registers (both are latency-bound; a store-to-load round trip per row would lengthen
+    them) and read each row's record of factors at one address."""
     m, n = C.shape
     j = c // 2
     fj = f[j]
@@ -405,33 +405,9 @@ def _relax_strip(C, S, E, SE, NE, f, b, x, c, y0, y1, fresh=False):
         if n > 1:
             y1[0] += SEr[0] * xr[1]
             y1[n - 1] += Er[n - 1] * xr[n - 1] + NEr[n - 1] * xr[n - 2]
-    x0 = x[c]
-    x1 = x[c + 1]
     down = j % 2 == 0  # LU: eliminate downwards, substitute upwards; UL: the mirror image
-    r = 0 if down else n - 1
-    step = 1 if down else -1
-    fr = fj[r]
-    p0 = fr[0] * y0[r] + fr[1] * y1[r]  # M = 0 on the first row eliminated
-    p1 = fr[1] * y0[r] + fr[2] * y1[r]
-    y0[r] = p0
-    y1[r] = p1
-    for _ in range(n - 1):
-        r += step
-        fr = fj[r]
-        s0 = y0[r]
-        s1 = y1[r]
-        p0, p1 = (fr[0] * s0 + fr[1] * s1 + fr[3] * p0 + fr[4] * p1,
-                  fr[1] * s0 + fr[2] * s1 + fr[5] * p0 + fr[6] * p1)
-        y0[r] = p0
-        y1[r] = p1
-    x0[r] = p0
-    x1[r] = p1
-    for _ in range(n - 1):
-        r -= step
-        fr = fj[r]
-        p0, p1 = y0[r] - fr[7] * p0 - fr[8] * p1, y1[r] - fr[9] * p0 - fr[10] * p1
-        x0[r] = p0
-        x1[r] = p1
+    _eliminate(fj, y0, y1, n, down)
+    _substitute_last(fj, x[c], x[c + 1], y0, y1, down, n)
 
 
 @njit(cache=True)
@@ -530,17 +506,20 @@ def _strip_rhs(E, SE, NE, b, x, c, t0, t1, right):
 
 
 @njit(cache=True, fastmath={"contract"})
-def _eliminate_first(fq, t0, t1, n):
-    """Elimination of the first strip (no left neighbour; LU, downwards): t = its s in,
-    y_r = Dp_r⁻¹ s_r + M_r y_{r−1} out."""
-    s0 = t0[0]
-    s1 = t1[0]
-    fr = fq[0]
-    q0 = fr[0] * s0 + fr[1] * s1
+def _eliminate(fq, t0, t1, n, down):
+    """Elimination of a strip with no left coupling to add (down: LU, top to bottom; else
+    UL): t = its s in, y_r = Dp_r⁻¹ s_r + M_r y_before out."""
+    r = 0 if down else n - 1
+    step = 1 if down else -1
+    s0 = t0[r]
+    s1 = t1[r]
+    fr = fq[r]
+    q0 = fr[0] * s0 + fr[1] * s1  # M = 0 on the first row eliminated
     q1 = fr[1] * s0 + fr[2] * s1
-    t0[0] = q0
-    t1[0] = q1
-    for r in range(1, n):
+    t0[r] = q0
+    t1[r] = q1
+    for _ in range(n - 1):
+        r += step
         fr = fq[r]
         s0 = t0[r]
         s1 = t1[r]
@@ -552,8 +531,9 @@ def _eliminate_first(fq, t0, t1, n):
 
 @njit(cache=True, fastmath={"contract"})
 def _substitute_last(fp, x0, x1, y0, y1, up, n):
-    """Back substitution of the last strip alone, after its elimination (up: an LU strip,
-    substituted from the bottom row up; else UL, from the top down) into columns x0, x1."""
+    """Back substitution of a strip after its elimination (up: an LU strip, substituted
+    from the bottom row up; else UL, from the top down) into columns x0, x1; in a wave
+    sweep, of the last strip, which has no next one to overlap with."""
     r = n - 1 if up else 0
     step = -1 if up else 1
     p0 = y0[r]
@@ -568,111 +548,80 @@ def _substitute_last(fp, x0, x1, y0, y1, up, n):
         x1[r] = p1
 
 
-@njit(cache=True, fastmath={"contract"})
-def _substitute_and_eliminate(E, SE, NE, fp, fq, x, yp0, yp1, yq0, yq1, c, n):
+@njit(cache=True, fastmath={"contract"}, inline="always")
+def _sweep_pair(E, SE, NE, fp, fq, x, yp0, yp1, yq0, yq1, c, n, d):
     """Strip P = (c−2, c−1)'s back substitution overlapped with strip Q = (c, c+1)'s
     elimination, which reads P's new column c−1 (in registers, as it is formed). P was
     eliminated in the opposite direction to Q (strip_factor_into), so both recurrences
-    run the same way, two independent chains at once: Q at row r needs P's rows r−1 … r+1,
-    i.e. P one row ahead. yq: Q's s without the left coupling (_strip_rhs); fp, fq: the
-    strips' factors, one record per row (a pointer each: the loop's ~12 streams then fit
-    the registers; with a pointer per coefficient they spilled, measured: the sweep 0.7–0.8×).
-    The first and last rows are peeled off, so the loop has no branch. Needs n ≥ 2. The
-    two directions are written out (measured: one loop with the direction as a runtime
-    step took 1.66x the time)."""
+    run the same way d (+1: down, for an LU Q; −1: up, for a UL one), two independent
+    chains at once: Q at row r needs P's rows r − d … r + d, i.e. P one row ahead. yq: Q's s without
+    the left coupling (_strip_rhs); fp, fq: the strips' factors, one record per row (a
+    pointer each: the loop's ~12 streams then fit the registers; with a pointer per
+    coefficient they spilled, measured: the sweep 0.7–0.8×). The first and last rows are
+    peeled off, so the loop has no branch. Needs n ≥ 2."""
     xp0 = x[c - 2]
     xp1 = x[c - 1]
     El = E[c - 1]
-    SEl = SE[c - 1]
-    NEl = NE[c - 1]
-    if (c // 2) % 2 == 1:  # P is LU (substitutes upwards), Q is UL (eliminates upwards)
-        p0 = yp0[n - 1]
-        p1 = yp1[n - 1]
-        xp0[n - 1] = p0
-        xp1[n - 1] = p1
-        cur = p1  # column c−1 at row r
-        fr = fp[n - 2]  # P's row n − 2, for Q's row n − 1 (the first it eliminates: M = 0)
-        p0, p1 = yp0[n - 2] - fr[7] * p0 - fr[8] * p1, yp1[n - 2] - fr[9] * p0 - fr[10] * p1
-        xp0[n - 2] = p0
-        xp1[n - 2] = p1
-        s0 = yq0[n - 1] + El[n - 1] * cur + SEl[n - 2] * p1
-        s1 = yq1[n - 1]
-        g = fq[n - 1]
-        q0 = g[0] * s0 + g[1] * s1
-        q1 = g[1] * s0 + g[2] * s1
-        yq0[n - 1] = q0
-        yq1[n - 1] = q1
-        old = cur  # … at row r + 1
+    up = d < 0
+    r = n - 1 if up else 0  # the first row of both
+    behind = NE[c - 1] if up else SE[c - 1]  # Q's row r to P's row r − d (formed a step before) …
+    ahead = SE[c - 1] if up else NE[c - 1]  # … and to P's row r + d (formed in this step)
+    p0 = yp0[r]
+    p1 = yp1[r]
+    xp0[r] = p0
+    xp1[r] = p1
+    cur = p1  # column c−1 at row r
+    fr = fp[r + d]  # P's next row, for Q's first (which it eliminates with M = 0)
+    p0, p1 = yp0[r + d] - fr[7] * p0 - fr[8] * p1, yp1[r + d] - fr[9] * p0 - fr[10] * p1
+    xp0[r + d] = p0
+    xp1[r + d] = p1
+    s0 = yq0[r] + El[r] * cur + ahead[r + d] * p1
+    s1 = yq1[r]
+    g = fq[r]
+    q0 = g[0] * s0 + g[1] * s1
+    q1 = g[1] * s0 + g[2] * s1
+    yq0[r] = q0
+    yq1[r] = q1
+    old = cur  # column c−1 at row r − d
+    cur = p1
+    for _ in range(n - 2):
+        r += d
+        fr = fp[r + d]  # P's row r + d
+        p0, p1 = yp0[r + d] - fr[7] * p0 - fr[8] * p1, yp1[r + d] - fr[9] * p0 - fr[10] * p1
+        xp0[r + d] = p0
+        xp1[r + d] = p1
+        s0 = yq0[r] + El[r] * cur + behind[r - d] * old + ahead[r + d] * p1
+        s1 = yq1[r]
+        g = fq[r]
+        t0 = g[0] * s0 + g[1] * s1
+        t1 = g[1] * s0 + g[2] * s1
+        t0 = t0 + g[3] * q0  # one multiply-add after another: two deep on q
+        t0 = t0 + g[4] * q1
+        t1 = t1 + g[5] * q0
+        t1 = t1 + g[6] * q1
+        yq0[r] = t0
+        yq1[r] = t1
+        q0 = t0
+        q1 = t1
+        old = cur
         cur = p1
-        for r in range(n - 2, 0, -1):
-            fr = fp[r - 1]  # P's row r − 1
-            p0, p1 = yp0[r - 1] - fr[7] * p0 - fr[8] * p1, yp1[r - 1] - fr[9] * p0 - fr[10] * p1
-            xp0[r - 1] = p0
-            xp1[r - 1] = p1
-            s0 = yq0[r] + El[r] * cur + NEl[r + 1] * old + SEl[r - 1] * p1
-            s1 = yq1[r]
-            g = fq[r]
-            t0 = g[0] * s0 + g[1] * s1
-            t1 = g[1] * s0 + g[2] * s1
-            t0 = t0 + g[3] * q0  # one multiply-add after another: two deep on q
-            t0 = t0 + g[4] * q1
-            t1 = t1 + g[5] * q0
-            t1 = t1 + g[6] * q1
-            yq0[r] = t0
-            yq1[r] = t1
-            q0 = t0
-            q1 = t1
-            old = cur
-            cur = p1
-        s0 = yq0[0] + El[0] * cur + NEl[1] * old
-        s1 = yq1[0]
-        g = fq[0]
-        yq0[0] = g[0] * s0 + g[1] * s1 + g[3] * q0 + g[4] * q1
-        yq1[0] = g[1] * s0 + g[2] * s1 + g[5] * q0 + g[6] * q1
-    else:  # P is UL (substitutes downwards), Q is LU (eliminates downwards)
-        p0 = yp0[0]
-        p1 = yp1[0]
-        xp0[0] = p0
-        xp1[0] = p1
-        cur = p1  # column c−1 at row r
-        fr = fp[1]  # P's row 1, for Q's row 0
-        p0, p1 = yp0[1] - fr[7] * p0 - fr[8] * p1, yp1[1] - fr[9] * p0 - fr[10] * p1
-        xp0[1] = p0
-        xp1[1] = p1
-        s0 = yq0[0] + El[0] * cur + NEl[1] * p1
-        s1 = yq1[0]
-        g = fq[0]
-        q0 = g[0] * s0 + g[1] * s1
-        q1 = g[1] * s0 + g[2] * s1
-        yq0[0] = q0
-        yq1[0] = q1
-        old = cur  # … at row r − 1
-        cur = p1
-        for r in range(1, n - 1):
-            fr = fp[r + 1]  # P's row r + 1
-            p0, p1 = yp0[r + 1] - fr[7] * p0 - fr[8] * p1, yp1[r + 1] - fr[9] * p0 - fr[10] * p1
-            xp0[r + 1] = p0
-            xp1[r + 1] = p1
-            s0 = yq0[r] + El[r] * cur + SEl[r - 1] * old + NEl[r + 1] * p1
-            s1 = yq1[r]
-            g = fq[r]
-            t0 = g[0] * s0 + g[1] * s1
-            t1 = g[1] * s0 + g[2] * s1
-            t0 = t0 + g[3] * q0  # one multiply-add after another: two deep on q
-            t0 = t0 + g[4] * q1
-            t1 = t1 + g[5] * q0
-            t1 = t1 + g[6] * q1
-            yq0[r] = t0
-            yq1[r] = t1
-            q0 = t0
-            q1 = t1
-            old = cur
-            cur = p1
-        s0 = yq0[n - 1] + El[n - 1] * cur + SEl[n - 2] * old
-        s1 = yq1[n - 1]
-        g = fq[n - 1]
-        yq0[n - 1] = g[0] * s0 + g[1] * s1 + g[3] * q0 + g[4] * q1
-        yq1[n - 1] = g[1] * s0 + g[2] * s1 + g[5] * q0 + g[6] * q1
+    r += d  # Q's last row: P is complete
+    s0 = yq0[r] + El[r] * cur + behind[r - d] * old
+    s1 = yq1[r]
+    g = fq[r]
+    yq0[r] = g[0] * s0 + g[1] * s1 + g[3] * q0 + g[4] * q1
+    yq1[r] = g[1] * s0 + g[2] * s1 + g[5] * q0 + g[6] * q1
+
+
+@njit(cache=True, fastmath={"contract"})
+def _substitute_and_eliminate(E, SE, NE, fp, fq, x, yp0, yp1, yq0, yq1, c, n):
+    """_sweep_pair in the direction of strip Q = (c, c+1): up if Q is UL (P, LU,
+    substitutes upwards), down otherwise. Each branch inlines it with a constant d, so
+    its loop compiles with constant strides (with d a runtime value: 1.52×, measured)."""
+    if (c // 2) % 2 == 1:
+        _sweep_pair(E, SE, NE, fp, fq, x, yp0, yp1, yq0, yq1, c, n, -1)
+    else:
+        _sweep_pair(E, SE, NE, fp, fq, x, yp0, yp1, yq0, yq1, c, n, 1)
 
 
 @njit(cache=True)
@@ -708,7 +657,7 @@ def relax_strips_wave(C, S, E, SE, NE, cp, inv, f, b, x, xc, add, y0, y1):
         t1 = y1[o:o + n]
         _strip_rhs(E, SE, NE, b, x, c, t0, t1, c + 2 < m)
         if j == 0:
-            _eliminate_first(f[0], t0, t1, n)
+            _eliminate(f[0], t0, t1, n, True)
         else:
             op = n - o
             _substitute_and_eliminate(E, SE, NE, f[j - 1], f[j], x, y0[op:op + n], y1[op:op + n], t0, t1, c, n)
@@ -1902,12 +1851,6 @@ class Hierarchy:
                    L["x"], *k1, *k2, ws.ground, b, r, z, p, Ap, x, ws.y0, ws.y1, pre, self.clusters,
                    (ws.first, ws.rows, ws.m0, ws.m1, ws.parent0), (ws.invd0, ws.invd1, ws.g0, ws.rho0, ws.rho1),
                    n0, n1, warm, tol, max_iterations)
-
-    def smooth(self, b: np.ndarray, x: np.ndarray, reverse: bool = False) -> None:
-        """One block Gauss–Seidel strip sweep on the finest level, in place."""
-        L, ws = self.ws.lists, self.ws
-        relax_strips(L["C"][0], L["S"][0], L["E"][0], L["SE"][0], L["NE"][0], L["cp"][0], L["inv"][0], L["f"][0],
-                     b, x, reverse, ws.y0, ws.y1)
 
     def v_cycle(self, b: np.ndarray) -> np.ndarray:
         x = np.empty_like(b)
