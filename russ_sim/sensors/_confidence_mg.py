@@ -1638,12 +1638,20 @@ def _precondition(Cs, Ss, Es, SEs, NEs, cps, invs, fs, pws, pes, bs, xs, c1, v1,
                   r, z, y0, y1, pre)
     else:
         _v_cycle(Cs, Ss, Es, SEs, NEs, cps, invs, fs, pws, pes, bs, xs, 0, r, z, y0, y1, pre)
-    if not clusters or pre or nl < 2:
+    if pre or nl < 2:
+        return _dots(z, u, v)
+    return _correct(Es[0], SEs[0], NEs[0], z, xs[1], clusters, cl_idx, cl_val, n0, n1, u, v)
+
+
+@njit(cache=True)
+def _correct(E, SE, NE, z, xc, clusters, cl_idx, cl_val, n0, n1, u, v):
+    """cluster_correct if clusters (cl_idx, cl_val: the clusters' arrays, Workspace.clusters),
+    else only the products; returns (z·u, z·v)."""
+    if not clusters:
         return _dots(z, u, v)
     first, rows, m0, m1, parent0 = cl_idx
     invd0, invd1, g0, rho0, rho1 = cl_val
-    return cluster_correct(Es[0], SEs[0], NEs[0], z, xs[1], first, rows, m0, m1, invd0, invd1, g0, parent0, n0, n1,
-                           rho0, rho1, u, v)
+    return cluster_correct(E, SE, NE, z, xc, first, rows, m0, m1, invd0, invd1, g0, parent0, n0, n1, rho0, rho1, u, v)
 
 
 @njit(cache=True)
@@ -1764,6 +1772,12 @@ class Workspace:
             self._outer[dtype] = tuple(self._arena.take(self.shape, dtype) for _ in range(5))
         return self._outer[dtype]
 
+    def clusters(self) -> tuple:
+        """The clusters' arrays as cluster_correct reads them: (first, rows, m0, m1, parent0)
+        and (invd0, invd1, g0, rho0, rho1)."""
+        return (self.first, self.rows, self.m0, self.m1, self.parent0), (self.invd0, self.invd1, self.g0, self.rho0,
+                                                                           self.rho1)
+
     def kscratch(self, k: int) -> tuple:
         if k not in self._kscratch:
             self._kscratch[k] = tuple(self._arena.take(self.lists["C"][k].shape, self.dtype) for _ in range(5))
@@ -1814,13 +1828,11 @@ class Hierarchy:
     def correct_clusters(self, z: np.ndarray, u: np.ndarray, v: np.ndarray) -> tuple[float, float]:
         """z += the cluster corrections (cluster_correct), for z just computed by
         k_cycle_into with pre=False; returns (z·u, z·v) (taken in the same pass)."""
-        ws = self.ws
-        if not self.clusters or len(self.levels) < 2:
+        if len(self.levels) < 2:
             return _dots(z, u, v)
-        L = ws.lists
-        return cluster_correct(L["E"][0], L["SE"][0], L["NE"][0], z, L["x"][1], ws.first, ws.rows, ws.m0, ws.m1,
-                               ws.invd0, ws.invd1, ws.g0, ws.parent0, ws.n_clusters[0], ws.n_clusters[1], ws.rho0,
-                               ws.rho1, u, v)
+        ws, L = self.ws, self.ws.lists
+        return _correct(L["E"][0], L["SE"][0], L["NE"][0], z, L["x"][1], self.clusters, *ws.clusters(), *ws.n_clusters,
+                        u, v)
 
     def solve(self, b: np.ndarray, r: np.ndarray, z: np.ndarray, p: np.ndarray, Ap: np.ndarray, x: np.ndarray,
               tol: float, warm: bool = False, max_iterations: int = 200, pre: bool = False) -> int:
@@ -1849,8 +1861,7 @@ class Hierarchy:
         n0, n1 = ws.n_clusters
         return fcg(L["C"], L["S"], L["E"], L["SE"], L["NE"], L["cp"], L["inv"], L["f"], L["pw"], L["pe"], L["b"],
                    L["x"], *k1, *k2, ws.ground, b, r, z, p, Ap, x, ws.y0, ws.y1, pre, self.clusters,
-                   (ws.first, ws.rows, ws.m0, ws.m1, ws.parent0), (ws.invd0, ws.invd1, ws.g0, ws.rho0, ws.rho1),
-                   n0, n1, warm, tol, max_iterations)
+                   *ws.clusters(), n0, n1, warm, tol, max_iterations)
 
     def v_cycle(self, b: np.ndarray) -> np.ndarray:
         x = np.empty_like(b)
