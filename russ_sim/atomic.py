@@ -30,6 +30,22 @@ def atomic_path(path: Path, suffix: str = ".tmp") -> Iterator[Path]:
         Path(tmp).unlink(missing_ok=True)
 
 
+def usable_dir(path: Path) -> Path:
+    """`path` as a folder results can be written to, checked before any work: created if
+    missing, a probe file written and removed in it. OSError naming the folder otherwise."""
+    path = Path(path)
+    if path.exists() and not path.is_dir():
+        raise NotADirectoryError(f"output folder {path} is an existing file, not a folder")
+    try:
+        path.mkdir(parents=True, exist_ok=True)
+        fd, probe = tempfile.mkstemp(dir=path, prefix=".write-probe.")
+        os.close(fd)
+        os.unlink(probe)
+    except OSError as exc:
+        raise OSError(f"output folder {path} cannot be created or written: {exc.strerror or exc}") from None
+    return path
+
+
 def write_bytes(path: Path, data: bytes) -> None:
     with atomic_path(path) as tmp, open(tmp, "wb") as f:
         f.write(data)

@@ -20,35 +20,37 @@ from pathlib import Path
 
 import numpy as np
 
-from russ_sim.atomic import write_json
+from russ_sim.atomic import usable_dir, write_json
 from russ_sim.threads import cpu_count
 
 
 def cmd_run(args: argparse.Namespace) -> int:
     """Main job: one full motion-aware episode of the task, metrics against ground truth."""
-    from russ_sim.bench.episode import print_summary, run_episode
-    from russ_sim.config import load_task
+    from russ_sim.config import load_task, parse_setting
 
+    # Settings and the output folder are checked before anything is built or run.
     overrides = {}
     if args.case is not None:
         overrides["move_case"] = args.case
-    for item in args.set or []:
-        key, sep, value = item.partition("=")
-        if not sep:
-            raise SystemExit(f"russ-sim run: --set takes key=value, got {item!r}")
-        import yaml
-
-        overrides[key] = yaml.safe_load(value)
-    if args.sensors == "process":  # unless --set chose otherwise
-        overrides.setdefault("sensor_latency_frames", 1)
-        overrides.setdefault("sensor_process", True)
     try:
+        for item in args.set or []:
+            key, value = parse_setting(item)
+            overrides[key] = value
+        if args.sensors == "process":  # unless --set chose otherwise
+            overrides.setdefault("sensor_latency_frames", 1)
+            overrides.setdefault("sensor_process", True)
         config = load_task(args.task, **overrides)
-    except (ValueError, TypeError) as exc:
+    except ValueError as exc:
         raise SystemExit(f"russ-sim run: {exc}") from None
+    out = Path(args.out) if args.out else Path("runs") / f"{config.name}_seed{args.seed}"
+    try:
+        usable_dir(out)
+    except OSError as exc:
+        raise SystemExit(f"russ-sim run: --out: {exc}") from None
+    from russ_sim.bench.episode import print_summary, run_episode
+
     # one core each for this process and the sensor process (measured best: 0.89-0.92x vs 0.71x with two)
     threads = args.threads if args.threads is not None else (1 if config.sensor_process else cpu_count())
-    out = Path(args.out) if args.out else Path("runs") / f"{config.name}_seed{args.seed}"
     where = ("in a second process, each frame observed one frame period after its exposure" if config.sensor_process
              else "in this process" + (", one frame period late" if config.sensor_latency_frames else ""))
     print(f"russ-sim run: task {config.name} (case {config.move_case}, {config.moves} move(s)), seed {args.seed}; "
@@ -283,6 +285,11 @@ def cmd_sweep(args: argparse.Namespace) -> int:
     if args.experiment is None:
         raise SystemExit(f"russ-sim sweep: name an experiment: {', '.join(EXPERIMENTS)}")
     out = Path(args.out) if args.out else Path("runs") / f"sweep_{args.experiment}"
+    if args.experiment in EXPERIMENTS:  # an unknown name is run_sweep's error, with the valid ones
+        try:
+            usable_dir(out)
+        except OSError as exc:
+            raise SystemExit(f"russ-sim sweep: --out: {exc}") from None
     t0 = time.perf_counter()
 
     def progress(row: dict) -> None:

@@ -1,13 +1,25 @@
-"""Task configuration: one frozen dataclass, loaded from `envs/<task>.yaml`, overridable
-field by field (`gym.make(id, **overrides)`), validated with messages that name the valid
-choices. SI units inside; the field name carries the unit where it is not obvious."""
+"""Task configuration: one frozen dataclass, loaded from `envs/<task>.yaml` (or any task
+file), overridable field by field (`gym.make(id, **overrides)`, `russ-sim run --set`).
+
+Every value, whichever route it comes by, passes one validation layer (`validate`): its
+type from the dataclass annotation (a bool field takes only a bool, an int field no
+fraction, a float field a finite number, never a string), then the field's range in
+`RULES`. Errors are `ConfigError` (a ValueError) naming the field, the value given and what
+is valid. SI units inside; the field name carries the unit where it is not obvious."""
 
 from __future__ import annotations
 
 import dataclasses
+import math
+import numbers
+import re
+import typing
+from collections.abc import Callable, Mapping
 from dataclasses import dataclass, field, fields
 from pathlib import Path
+from typing import Any
 
+import numpy as np
 import yaml
 
 from russ_sim.paths import ENVS_DIR
@@ -15,6 +27,14 @@ from russ_sim.paths import ENVS_DIR
 ACTION_MODES = ("absolute", "delta")
 MASK_BACKENDS = ("learned", "threshold", "oracle")
 MOVE_CASES = (1, 2)  # paper Sec. IV: 1 = robot leaves the camera view, 2 = robot stays in contact
+REWARD_TERMS = ("visibility", "progress", "force", "safety")
+# The highest force applied in robotic ultrasound exams found by the systematic review
+# Sensors 25(11):3415, 2025 (26 studies, abdominal exams): no task may allow more contact force.
+SAFETY_FORCE_LIMIT_N = 34.5
+# At 0.1 m/s consecutive B-mode frames at 50 fps lie 2 mm apart, four voxels of the 0.5 mm
+# compounding grid: faster leaves gaps in the volume. The default scan is 12 mm/s.
+MAX_SCAN_SPEED_M_S = 0.1
+CAMERA_MAX_SIZE = (2048, 1536)  # the Kinect colour mode (russ_sim.sensors.camera.MAX_SIZE)
 
 
 @dataclass(frozen=True)
@@ -64,7 +84,7 @@ class TaskConfig:
     delta_force_n: float = 0.5
     # --- episode
     episode_s: float = 150.0  # truncation
-    safety_force_n: float = 25.0  # contact force above this ends the episode (terminated)
+    safety_force_n: float = 25.0  # contact force above this ends the episode (at most SAFETY_FORCE_LIMIT_N)
     # --- reward (terms are in info["reward_terms"]; the reward is their weighted sum)
     target_force_n: float = 5.0
     reward_weights: dict = field(default_factory=lambda: {
@@ -91,65 +111,7 @@ class TaskConfig:
     fine_adjustment: bool = True  # Eq. 8–9 when stitching
 
     def __post_init__(self) -> None:
-        def positive(*names):
-            for n in names:
-                v = getattr(self, n)
-                if not (isinstance(v, (int, float)) and v > 0):
-                    raise ValueError(f"{n} must be > 0, got {v!r}")
-
-        def interval(name, lo_min=0.0):
-            v = getattr(self, name)
-            if not (isinstance(v, (tuple, list)) and len(v) == 2 and lo_min <= v[0] <= v[1]):
-                raise ValueError(f"{name} must be a pair (low, high) with {lo_min} <= low <= high, got {v!r}")
-            object.__setattr__(self, name, (float(v[0]), float(v[1])))
-
-        if not (isinstance(self.moves, int) and self.moves >= 0):
-            raise ValueError(f"moves must be an integer >= 0, got {self.moves!r}")
-        for n in ("move_window_s", "move_duration_s", "move_translation_m"):
-            interval(n)
-        if self.move_duration_s[0] <= 0:
-            raise ValueError(f"move_duration_s must be > 0, got {self.move_duration_s}")
-        if not 0 <= self.move_rotation_deg <= 180:
-            raise ValueError(f"move_rotation_deg must be in [0, 180], got {self.move_rotation_deg}")
-        if self.move_case not in MOVE_CASES:
-            raise ValueError(f"move_case must be one of {MOVE_CASES} (1: robot out of view, 2: in contact), got {self.move_case!r}")
-        if self.action_mode not in ACTION_MODES:
-            raise ValueError(f"action_mode must be one of {ACTION_MODES}, got {self.action_mode!r}")
-        if self.sweep_start_m < 0 or self.sweep_length_m < 0:
-            raise ValueError(f"sweep_start_m and sweep_length_m must be >= 0, got {self.sweep_start_m}, {self.sweep_length_m}")
-        positive("control_hz", "ultrasound_fps", "camera_fps", "max_force_n", "delta_translation_m",
-                 "delta_rotation_rad", "delta_force_n", "episode_s", "safety_force_n", "scan_speed_m_s",
-                 "confidence_every_s", "resume_threshold_m", "move_min_gap_s")
-        for n in ("ultrasound_fps", "camera_fps"):
-            if getattr(self, n) > self.control_hz:
-                raise ValueError(f"{n} ({getattr(self, n)}) cannot exceed control_hz ({self.control_hz})")
-        if not (isinstance(self.camera_width, int) and isinstance(self.camera_height, int)):
-            raise ValueError("camera_width and camera_height must be integers")
-        if not (isinstance(self.still_width, int) and self.still_width % 4 == 0 and 0 < self.still_width <= 2048):
-            raise ValueError(f"still_width must be a multiple of 4 in (0, 2048] (4:3 still), got {self.still_width!r}")
-        if self.sensor_latency_frames not in (0, 1):
-            raise ValueError(f"sensor_latency_frames must be 0 or 1, got {self.sensor_latency_frames!r}")
-        if self.sensor_process and self.sensor_latency_frames != 1:
-            raise ValueError("sensor_process needs sensor_latency_frames=1 (a frame arrives a period after exposure)")
-        if self.still_every_s < 0:
-            raise ValueError(f"still_every_s must be >= 0 (0 = no stills), got {self.still_every_s}")
-        if self.mask_backend not in MASK_BACKENDS:
-            raise ValueError(f"mask_backend must be one of {MASK_BACKENDS}, got {self.mask_backend!r}")
-        if self.mask_backend == "oracle" and not self.ground_truth_masks:
-            object.__setattr__(self, "ground_truth_masks", True)  # the oracle reads them
-        if not 0 <= self.scan_force_n <= self.max_force_n:
-            raise ValueError(f"scan_force_n must be in [0, max_force_n={self.max_force_n}], got {self.scan_force_n}")
-        if not 0 < self.dice_threshold < 1:
-            raise ValueError(f"dice_threshold must be in (0, 1), got {self.dice_threshold}")
-        if not (isinstance(self.dice_lag_frames, int) and self.dice_lag_frames >= 1):
-            raise ValueError(f"dice_lag_frames must be an integer >= 1, got {self.dice_lag_frames!r}")
-        if not (isinstance(self.registration_frames, int) and self.registration_frames >= 1):
-            raise ValueError(f"registration_frames must be an integer >= 1, got {self.registration_frames!r}")
-        if not (isinstance(self.n_update, int) and self.n_update >= 1):
-            raise ValueError(f"n_update must be an integer >= 1, got {self.n_update!r}")
-        unknown = set(self.reward_weights) - {"visibility", "progress", "force", "safety"}
-        if unknown:
-            raise ValueError(f"unknown reward_weights {sorted(unknown)}; valid: visibility, progress, force, safety")
+        validate(self)
 
     @property
     def ultrasound_every(self) -> int:
@@ -166,6 +128,249 @@ class TaskConfig:
 
 
 FIELD_NAMES = tuple(f.name for f in fields(TaskConfig))
+FIELD_TYPES: dict[str, Any] = typing.get_type_hints(TaskConfig)
+
+
+class ConfigError(ValueError):
+    """A task setting or task file that is not valid. The message names the field (or the
+    file and line), the value given and what is valid; `field` is the field's name if one."""
+
+    def __init__(self, message: str, field: str | None = None) -> None:
+        super().__init__(message)
+        self.field = field
+
+
+def _not_bool(v: Any) -> bool:
+    return not isinstance(v, (bool, np.bool_))
+
+
+def _typed(name: str, tp: Any, v: Any) -> Any:
+    """`v` as a value of the annotation `tp` (ints and floats as Python numbers, lists of a
+    pair as tuples), or a ConfigError naming the field."""
+    def wrong(what: str) -> ConfigError:
+        return ConfigError(f"{name}={v!r} is not valid: must be {what}, got a {type(v).__name__}", name.split("[")[0])
+
+    if tp is bool:
+        if isinstance(v, (bool, np.bool_)):
+            return bool(v)
+        raise wrong("true or false (a bool)")
+    if tp is int:
+        if isinstance(v, numbers.Integral) and _not_bool(v):
+            return int(v)
+        if isinstance(v, numbers.Real) and _not_bool(v) and math.isfinite(v) and float(v).is_integer():
+            return int(v)
+        raise wrong("an integer")
+    if tp is float:
+        if isinstance(v, numbers.Real) and _not_bool(v):
+            if math.isfinite(v):
+                return float(v)
+            raise ConfigError(f"{name}={v!r} is not valid: must be a finite number", name.split("[")[0])
+        raise wrong("a number")
+    if tp is str:
+        if isinstance(v, str):
+            return v
+        raise wrong("a string")
+    if typing.get_origin(tp) is tuple:
+        args = typing.get_args(tp)
+        if isinstance(v, (tuple, list)) and len(v) == len(args):
+            return tuple(_typed(f"{name}[{k}]", a, x) for k, (a, x) in enumerate(zip(args, v)))
+        raise wrong(f"a list of {len(args)} values")
+    if tp is dict or typing.get_origin(tp) is dict:
+        if isinstance(v, Mapping):
+            return dict(v)
+        raise wrong("a mapping")
+    raise TypeError(f"TaskConfig.{name}: its annotation {tp!r} has no type check in russ_sim.config._typed")
+
+
+@dataclass(frozen=True)
+class Rule:
+    """What a field's value must satisfy once its type is right: `ok(value, config)`, and
+    `valid(config)` says it in words for the error message."""
+
+    ok: Callable[[Any, TaskConfig], bool]
+    valid: Callable[[TaskConfig], str]
+
+
+def _bound(c: TaskConfig, b: float | str | None) -> float | None:
+    return getattr(c, b) if isinstance(b, str) else b
+
+
+def _show(c: TaskConfig, b: float | str) -> str:
+    return f"{b}={getattr(c, b):g}" if isinstance(b, str) else f"{b:g}"
+
+
+def _within(v: float, lo: float | None, hi: float | None, lo_open: bool, hi_open: bool) -> bool:
+    return ((lo is None or (v > lo if lo_open else v >= lo))
+            and (hi is None or (v < hi if hi_open else v <= hi)))
+
+
+def _interval(c: TaskConfig, lo, hi, lo_open: bool, hi_open: bool) -> str:
+    if lo is not None and hi is not None:
+        return f"in {'(' if lo_open else '['}{_show(c, lo)}, {_show(c, hi)}{')' if hi_open else ']'}"
+    if lo is not None:
+        return f"{'>' if lo_open else '>='} {_show(c, lo)}"
+    return f"{'<' if hi_open else '<='} {_show(c, hi)}"
+
+
+def _words(text: str, unit: str, why: str) -> str:
+    return text + (f" {unit}" if unit else "") + (f" ({why})" if why else "")
+
+
+def number(lo: float | str | None = None, hi: float | str | None = None, *, lo_open: bool = False,
+           hi_open: bool = False, unit: str = "", why: str = "") -> Rule:
+    """A number in an interval; a bound given as a field name is that field's value."""
+    return Rule(lambda v, c: _within(v, _bound(c, lo), _bound(c, hi), lo_open, hi_open),
+                lambda c: _words(_interval(c, lo, hi, lo_open, hi_open), unit, why))
+
+
+def one_of(choices: tuple, why: str = "") -> Rule:
+    return Rule(lambda v, c: v in choices, lambda c: _words(f"one of {choices}", "", why))
+
+
+def flag() -> Rule:
+    """A bool: its type check is all there is to it."""
+    return Rule(lambda v, c: True, lambda c: "true or false")
+
+
+def pair(lo: float, hi: float, *, first_open: bool = False, ordered: bool = True, unit: str = "",
+         why: str = "") -> Rule:
+    """Two numbers, each in [lo, hi] (the first > lo if `first_open`), low <= high if `ordered`."""
+    def ok(v, c):
+        return (_within(v[0], lo, hi, first_open, False) and _within(v[1], lo, hi, False, False)
+                and (not ordered or v[0] <= v[1]))
+
+    what = (f"a pair (low, high) with {lo:g} {'<' if first_open else '<='} low <= high <= {hi:g}" if ordered
+            else f"a pair (x, y), each in [{lo:g}, {hi:g}]")
+    return Rule(ok, lambda c: _words(what, unit, why))
+
+
+def _weights_ok(v: dict, c: TaskConfig) -> bool:
+    return all(k in REWARD_TERMS for k in v) and all(
+        isinstance(w, numbers.Real) and _not_bool(w) and math.isfinite(w) and w >= 0 for w in v.values())
+
+
+def _aspect_ok(v: int, c: TaskConfig) -> bool:  # the camera's own rule (CameraConfig), checked before any model
+    return abs(c.camera_width / v - 4 / 3) <= 0.02
+
+
+RULES: dict[str, Rule] = {
+    "name": Rule(lambda v, c: re.fullmatch(r"[A-Za-z0-9_.-]+", v) is not None,
+                 lambda c: "a non-empty name of letters, digits, '_', '-' or '.' (runs are filed under it)"),
+    "moves": number(0, 100),
+    "move_window_s": pair(0.0, math.inf, unit="s"),
+    "move_duration_s": pair(0.0, math.inf, first_open=True, unit="s"),
+    "move_translation_m": pair(0.0, 0.3, ordered=False, unit="m",
+                               why="the phantom stays on the table: its mount is 0.38 m from the table's edge"),
+    "move_rotation_deg": number(0, 180, unit="deg"),
+    "move_min_gap_s": number(0, lo_open=True, unit="s"),
+    "move_case": one_of(MOVE_CASES, "1: robot out of view, 2: in contact"),
+    "initial_jitter_m": number(0, 0.1, unit="m", why="a placement jitter, below the paper's 110 x 140 mm moves"),
+    "initial_jitter_deg": number(0, 180, unit="deg"),
+    "start_parked": flag(),
+    "control_hz": number(100, 1000, unit="Hz", why="the robot is commanded at >= 100 Hz; physics runs at 1 kHz"),
+    "ultrasound_fps": number(0, "control_hz", lo_open=True, unit="Hz"),
+    "camera_fps": number(0, "control_hz", lo_open=True, unit="Hz"),
+    "camera_width": number(1, CAMERA_MAX_SIZE[0], unit="px", why="the Kinect colour mode"),
+    "camera_height": Rule(lambda v, c: 1 <= v <= CAMERA_MAX_SIZE[1] and _aspect_ok(v, c),
+                          lambda c: f"in [1, {CAMERA_MAX_SIZE[1]}] px with camera_width={c.camera_width} in 4:3 "
+                                    f"(the Kinect's {CAMERA_MAX_SIZE[0]}x{CAMERA_MAX_SIZE[1]} mode)"),
+    "sensor_latency_frames": one_of((0, 1)),
+    "sensor_process": Rule(lambda v, c: not v or c.sensor_latency_frames == 1,
+                           lambda c: "false unless sensor_latency_frames=1 (a frame arrives a period after exposure)"),
+    "depth_noise": flag(),
+    "observe_rgb": flag(),
+    "observe_depth": flag(),
+    "observe_bmode": flag(),
+    "still_width": Rule(lambda v, c: v % 4 == 0 and 0 < v <= CAMERA_MAX_SIZE[0],
+                        lambda c: f"a multiple of 4 in (0, {CAMERA_MAX_SIZE[0]}] px (a 4:3 still)"),
+    "still_every_s": number(0, unit="s", why="0 = no stills"),
+    "ground_truth_masks": flag(),
+    "action_mode": one_of(ACTION_MODES),
+    "max_force_n": number(0, "safety_force_n", lo_open=True, unit="N",
+                          why="the desired-force action stays within the safety limit"),
+    "delta_translation_m": number(0, 0.01, lo_open=True, unit="m",
+                                  why="per control step: 1 m/s at 100 Hz"),
+    "delta_rotation_rad": number(0, math.pi, lo_open=True, unit="rad"),
+    "delta_force_n": number(0, "max_force_n", lo_open=True, unit="N"),
+    "episode_s": number(0, lo_open=True, unit="s"),
+    "safety_force_n": number(0, SAFETY_FORCE_LIMIT_N, lo_open=True, unit="N",
+                             why="the highest force of robotic exams, Sensors 25(11):3415, 2025"),
+    "target_force_n": number(0, lo_open=True, unit="N"),
+    "reward_weights": Rule(_weights_ok, lambda c: f"a mapping of {', '.join(REWARD_TERMS)} to finite numbers >= 0"),
+    "scan_speed_m_s": number(0, MAX_SCAN_SPEED_M_S, lo_open=True, unit="m/s",
+                             why="2 mm between B-mode frames at 50 fps"),
+    "sweep_start_m": number(0, unit="m"),
+    "sweep_length_m": number(0, unit="m", why="0 = to the end of the path"),
+    "scan_force_n": number(0, "max_force_n", unit="N"),
+    "confidence_correction": flag(),
+    "confidence_every_s": number(0, lo_open=True, unit="s"),
+    "correction_threshold_deg": number(0, 90, unit="deg"),
+    "plan_tilt_error_deg": number(-90, 90, unit="deg"),
+    "n_update": number(1),
+    "max_correction_deg": number(0, 90, lo_open=True, unit="deg"),
+    "max_roll_deg": number(0, 90, lo_open=True, unit="deg"),
+    "dice_threshold": number(0, 1, lo_open=True, hi_open=True),
+    "dice_lag_frames": number(1, unit="camera frames"),
+    "registration_frames": number(1, unit="depth frames"),
+    "resume_threshold_m": number(0, lo_open=True, unit="m"),
+    "resume_without_marker": flag(),
+    "mask_backend": one_of(MASK_BACKENDS),
+    "oracle_transform": flag(),
+    "fine_adjustment": flag(),
+}
+
+
+def validate(config: TaskConfig) -> None:
+    """Check every field of `config` (types from the annotations, then `RULES`), storing the
+    values as their annotated types; ConfigError names the first bad field."""
+    for name in FIELD_NAMES:
+        object.__setattr__(config, name, _typed(name, FIELD_TYPES[name], getattr(config, name)))
+    for name in FIELD_NAMES:
+        rule = RULES.get(name)
+        value = getattr(config, name)
+        if rule is not None and not rule.ok(value, config):
+            raise ConfigError(f"{name}={value!r} is not valid: must be {rule.valid(config)}", name)
+    if config.mask_backend == "oracle" and not config.ground_truth_masks:
+        object.__setattr__(config, "ground_truth_masks", True)  # the oracle reads them
+
+
+def _unknown_keys(keys, where: str) -> None:
+    unknown = sorted(str(k) for k in keys if k not in FIELD_NAMES)
+    if unknown:
+        raise ConfigError(f"unknown config keys {unknown}{where}; valid keys: {', '.join(FIELD_NAMES)}")
+
+
+def _from_yaml(name: str, v: Any) -> Any:
+    """YAML 1.1 reads `1e9` (no dot) as a string: a numeric field takes a string float() reads.
+    Anything else is left for the type check to judge."""
+    tp = FIELD_TYPES[name]
+    if typing.get_origin(tp) is tuple and isinstance(v, (list, tuple)):
+        return [_str_number(x) for x in v]
+    return _str_number(v) if tp in (int, float) else v
+
+
+def _str_number(v: Any) -> Any:
+    if isinstance(v, str):
+        try:
+            return float(v)
+        except ValueError:
+            return v
+    return v
+
+
+def parse_setting(item: str) -> tuple[str, Any]:
+    """One `KEY=VALUE` (`russ-sim run --set`): the value read as YAML, numbers YAML leaves as
+    strings read as numbers; the key must be a TaskConfig field."""
+    key, sep, text = item.partition("=")
+    key = key.strip()
+    if not sep or not key:
+        raise ConfigError(f"a setting is KEY=VALUE, got {item!r}")
+    _unknown_keys([key], "")
+    try:
+        value = yaml.safe_load(text)
+    except yaml.YAMLError as exc:
+        raise ConfigError(f"{key}: {text!r} is not a YAML value ({getattr(exc, 'problem', None) or exc})", key) from None
+    return key, _from_yaml(key, value)
 
 
 def tasks_dir() -> Path:
@@ -176,28 +381,69 @@ def available_tasks() -> list[str]:
     return sorted(p.stem for p in tasks_dir().glob("*.yaml"))
 
 
-def load_task(task: str = "motion_aware_scan", **overrides) -> TaskConfig:
-    """`envs/<task>.yaml` with `overrides` on top; unknown keys are refused by name."""
+def task_path(task: str | Path) -> Path:
+    """A task's file: a Path, a string ending in .yaml/.yml or holding a '/', else the name
+    of a task in envs/."""
+    if isinstance(task, Path) or (isinstance(task, str) and (task.endswith((".yaml", ".yml")) or "/" in task)):
+        path = Path(task)
+        if not path.is_file():
+            raise ConfigError(f"task file {path} does not exist (or is not a file)")
+        return path
+    if not isinstance(task, str):
+        raise ConfigError(f"task must be a task name or a path to a .yaml file, got a {type(task).__name__}")
     path = tasks_dir() / f"{task}.yaml"
     if not path.is_file():
-        raise ValueError(f"unknown task {task!r}; available: {available_tasks()}")
-    with open(path) as f:
-        values = yaml.safe_load(f) or {}
+        raise ConfigError(f"unknown task {task!r}; available: {available_tasks()} (or give a path to a .yaml file)")
+    return path
+
+
+def read_task_file(path: Path) -> dict:
+    """The settings a task file holds, by field. The file must be a non-empty YAML mapping of
+    TaskConfig fields; its `name:` (the file's stem if absent) must be the file's stem, since
+    runs and reports are filed under the name and `--task NAME` finds the file by it."""
+    path = Path(path)
+    try:
+        text = path.read_text(encoding="utf-8")
+    except (OSError, UnicodeDecodeError) as exc:
+        raise ConfigError(f"task file {path} cannot be read: {exc}") from None
+    try:
+        values = yaml.safe_load(text)
+    except yaml.YAMLError as exc:
+        mark = getattr(exc, "problem_mark", None)
+        where = f" at line {mark.line + 1}, column {mark.column + 1}" if mark is not None else ""
+        raise ConfigError(f"task file {path}: YAML syntax error{where}: "
+                          f"{getattr(exc, 'problem', None) or exc}") from None
+    if values is None or values == {}:
+        raise ConfigError(f"task file {path} is empty: it must hold TaskConfig fields, one `key: value` a line "
+                          f"(at least `name: {path.stem}`)")
     if not isinstance(values, dict):
-        raise ValueError(f"{path} must hold a mapping of TaskConfig fields")
-    for source, keys in ((str(path), values), ("overrides", overrides)):
-        unknown = sorted(set(keys) - set(FIELD_NAMES))
-        if unknown:
-            raise ValueError(f"unknown config keys {unknown} in {source}; valid keys: {', '.join(FIELD_NAMES)}")
+        raise ConfigError(f"task file {path} must hold a mapping of TaskConfig fields (`key: value` lines), "
+                          f"got a {type(values).__name__}")
+    _unknown_keys(values, f" in {path}")
+    name = values.setdefault("name", path.stem)
+    if name != path.stem:
+        raise ConfigError(f"task file {path} says name: {name!r}, but its file stem is {path.stem!r}; a task's name "
+                          f"is its file's stem: rename the file or the name so they match", "name")
+    return {k: _from_yaml(k, v) for k, v in values.items()}
+
+
+def load_task(task: str | Path = "motion_aware_scan", **overrides) -> TaskConfig:
+    """The task file (`envs/<task>.yaml`, or a path) with `overrides` on top, validated;
+    unknown keys are refused by name, a bad value from the file is reported with its path."""
+    path = task_path(task)
+    values = read_task_file(path)
+    from_file = set(values) - set(overrides)
+    _unknown_keys(overrides, " in the overrides")
     values.update(overrides)
-    for k, v in values.items():  # YAML lists → tuples for the pair fields
-        if isinstance(v, list):
-            values[k] = tuple(v)
-    return TaskConfig(**values)
+    try:
+        return TaskConfig(**values)
+    except ConfigError as exc:
+        if exc.field in from_file:
+            raise ConfigError(f"{path}: {exc}", exc.field) from None
+        raise
 
 
 def replace(config: TaskConfig, **changes) -> TaskConfig:
-    unknown = sorted(set(changes) - set(FIELD_NAMES))
-    if unknown:
-        raise ValueError(f"unknown config keys {unknown}; valid keys: {', '.join(FIELD_NAMES)}")
+    """`config` with `changes`, validated like a new one."""
+    _unknown_keys(changes, "")
     return dataclasses.replace(config, **changes)

@@ -1,8 +1,8 @@
 """Checkpoint files of the perception nets: one torch file holding the format version,
 the architecture and its settings, the weights, the training config and the metrics.
 
-Loading checks all of it and fails with one message naming the file, what is wrong and
-how to make a new one, instead of a torch traceback.
+Loading checks all of it (every weight finite, too) and fails with one message naming the
+file, what is wrong and how to make a new one, instead of a torch traceback.
 """
 
 from __future__ import annotations
@@ -61,6 +61,12 @@ def read_checkpoint(path: Path, arch: str) -> dict[str, Any]:
     for key in ("arch_config", "state_dict", "train_config", "metrics"):
         if not isinstance(blob.get(key), dict):
             raise CheckpointError(f"checkpoint {path} lacks {key!r}; {remedy}")
+    for name, t in blob["state_dict"].items():  # a NaN weight would load and give empty masks
+        if isinstance(t, torch.Tensor) and t.is_floating_point():
+            bad = int((~torch.isfinite(t)).sum())
+            if bad:
+                raise CheckpointError(f"checkpoint {path}: tensor {name!r} holds {bad} NaN/inf value(s) of "
+                                      f"{t.numel()}; {remedy}")
     return blob
 
 
