@@ -14,12 +14,16 @@ optional prior rejects hypotheses that tilt the vertical (the arm lies on the ta
 
 from __future__ import annotations
 
+from collections.abc import Iterator
+from contextlib import contextmanager
 from dataclasses import dataclass, replace
 from typing import NamedTuple
 
 import numpy as np
 import open3d as o3d
 from scipy.spatial import cKDTree
+
+from russ_sim.registration.ransac import match_features
 
 _reg = o3d.pipelines.registration
 MIN_POINTS = 30  # fewer points cannot carry FPFH neighbourhoods or a meaningful ICP
@@ -45,6 +49,14 @@ class RegistrationConfig:
         the axis) — the prior that the arm lies on the table (FACTS.md §9).
     ransac_hypotheses may be 0 (upright hypotheses only).
     min_fitness / max_rmse: a result below fitness or above rmse is a failure.
+    clean_rmse / max_rmse_ratio: if clean_rmse is set (the residual a correct registration
+        of an unoccluded view reaches), a residual above max_rmse_ratio × clean_rmse is a
+        failure: a cloud slid or rolled onto a wrong part of the target fits it worse.
+    min_axis_margin: if set, poses shifted along the source's first principal axis (the
+        arm's: a cropped tube can slide along it) are refined too; the best wins, and if
+        the best of those ending more than axis_tolerance away along the axis scores
+        within min_axis_margin of it (score = fitness − rmse / final ICP distance), the
+        answer is ambiguous: a failure.
     """
 
     voxel: float = 0.005
@@ -65,7 +77,11 @@ class RegistrationConfig:
     upright_candidates: int = 4
     min_fitness: float = 0.5
     max_rmse: float = 0.003
-    seed: int = 0
+    clean_rmse: float | None = None
+    max_rmse_ratio: float = 2.5
+    min_axis_margin: float | None = None
+    axis_tolerance: float = 0.01
+    seed: int = 0  # of the feature RANSAC's samples: registration is a pure function of its input
 
     def __post_init__(self) -> None:
         for name in ("voxel", "feature_radius", "normal_radius", "max_rmse"):
@@ -77,6 +93,14 @@ class RegistrationConfig:
             raise ValueError(f"min_fitness must be in [0, 1], got {self.min_fitness!r}")
         if self.ransac_hypotheses < 0 or self.ransac_iterations < 1 or self.icp_iterations < 1:
             raise ValueError("ransac_hypotheses must be >= 0, ransac_iterations and icp_iterations >= 1")
+        if self.clean_rmse is not None and not self.clean_rmse > 0:
+            raise ValueError(f"clean_rmse must be > 0 m or None, got {self.clean_rmse!r}")
+        if not self.max_rmse_ratio >= 1:
+            raise ValueError(f"max_rmse_ratio must be >= 1, got {self.max_rmse_ratio!r}")
+        if self.min_axis_margin is not None and not self.min_axis_margin >= 0:
+            raise ValueError(f"min_axis_margin must be >= 0 or None, got {self.min_axis_margin!r}")
+        if not self.axis_tolerance > 0:
+            raise ValueError(f"axis_tolerance must be > 0 m, got {self.axis_tolerance!r}")
         if self.ransac_hypotheses == 0 and not (self.upright_search and self.max_tilt_deg is not None):
             raise ValueError("with ransac_hypotheses=0 the upright search (max_tilt_deg set) must propose hypotheses")
 
@@ -90,10 +114,16 @@ class RegistrationResult(NamedTuple):
     success: bool
     rmse_history: np.ndarray  # m, residual after every ICP iteration (all stages, in order)
     reason: str  # why it failed ("" on success)
+    # What failed, for a caller to act on (None on success): "input" (too few points),
+    # "no-hypothesis", "tilt", "overlap", "residual", "ambiguous-axis".
+    failure: str | None = None
+    # Score of the best pose minus that of the best pose ending elsewhere along the
+    # source's principal axis (inf when none was found or the check is off).
+    axis_margin: float = float("inf")
 
 
-def failure(reason: str) -> RegistrationResult:
-    return RegistrationResult(np.eye(4), float("inf"), 0.0, False, np.zeros(0), reason)
+def failure(reason: str, kind: str = "input") -> RegistrationResult:
+    return RegistrationResult(np.eye(4), float("inf"), 0.0, False, np.zeros(0), reason, kind)
 
 
 def as_points(points: np.ndarray, name: str) -> np.ndarray:
@@ -160,6 +190,19 @@ def _tilt_deg(T: np.ndarray) -> float:
     return float(np.degrees(np.arccos(np.clip(T[2, 2], -1.0, 1.0))))
 
 
+@contextmanager
+def one_thread() -> Iterator[None]:
+    """Open3D on one thread: its ICP sums the normal equations over threads in an order
+    that varies from call to call (T differs by ~1e-15 between repeats on 2 threads,
+    measured); on one thread it is bit-identical."""
+    n = o3d.utility.get_max_threads()
+    o3d.utility.set_max_threads(1)
+    try:
+        yield
+    finally:
+        o3d.utility.set_max_threads(n)
+
+
 def icp(
     source: o3d.geometry.PointCloud,
     target: o3d.geometry.PointCloud,
@@ -184,7 +227,8 @@ def icp(
         if record:
             prev = np.inf
             for _ in range(config.icp_iterations):
-                r = _reg.registration_icp(source, target, dist, T, method, _reg.ICPConvergenceCriteria(max_iteration=1))
+                with one_thread():
+                    r = _reg.registration_icp(source, target, dist, T, method, _reg.ICPConvergenceCriteria(max_iteration=1))
                 T = np.asarray(r.transformation)
                 rmse, fitness = _plane_residual(src_pts, tgt_pts, tgt_nrm, T, dist, tree)
                 history.append(rmse)
@@ -192,9 +236,10 @@ def icp(
                     break
                 prev = rmse
         else:
-            r = _reg.registration_icp(
-                source, target, dist, T, method,
-                _reg.ICPConvergenceCriteria(config.icp_relative, config.icp_relative, config.icp_iterations))
+            with one_thread():
+                r = _reg.registration_icp(
+                    source, target, dist, T, method,
+                    _reg.ICPConvergenceCriteria(config.icp_relative, config.icp_relative, config.icp_iterations))
             T = np.asarray(r.transformation)
     if not record:
         rmse, fitness = _plane_residual(src_pts, tgt_pts, tgt_nrm, T, config.icp_distances[-1], tree)
@@ -248,23 +293,15 @@ def prepare(
 
 
 def global_hypotheses(source: Prepared, target: Prepared, config: RegistrationConfig) -> list[np.ndarray]:
-    """Seeded RANSAC runs over persistent-feature matches → candidate T_target_source."""
-    dist = 1.5 * config.voxel
-    checkers = [
-        _reg.CorrespondenceCheckerBasedOnEdgeLength(config.edge_consistency),
-        _reg.CorrespondenceCheckerBasedOnDistance(dist),
-    ]
-    out = []
-    for h in range(config.ransac_hypotheses):
-        o3d.utility.random.seed(config.seed + h)
-        r = _reg.registration_ransac_based_on_feature_matching(
-            source.key_points, target.key_points, source.key_features, target.key_features, False, dist,
-            _reg.TransformationEstimationPointToPoint(False), 3, checkers,
-            _reg.RANSACConvergenceCriteria(config.ransac_iterations, 0.999))
-        T = np.asarray(r.transformation).copy()
-        if r.fitness > 0 and (config.max_tilt_deg is None or _tilt_deg(T) <= config.max_tilt_deg):
-            out.append(T)
-    return out
+    """Seeded RANSAC over persistent-feature matches (`ransac.match_features`, ours:
+    Open3D's feature-matching RANSAC is not repeatable) → up to `ransac_hypotheses`
+    distinct candidates T_target_source, most inliers first."""
+    src = np.asarray(source.key_points.points)
+    tgt = np.asarray(target.key_points.points)
+    found = match_features(src, tgt, np.asarray(source.key_features.data).T, np.asarray(target.key_features.data).T,
+                           1.5 * config.voxel, config.edge_consistency, config.ransac_iterations,
+                           config.ransac_hypotheses, config.seed, config.max_tilt_deg)
+    return [T for T in found.transforms]
 
 
 def _footprint(points: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -367,27 +404,23 @@ def align_prepared(
         if config.ransac_hypotheses > 0:
             candidates += global_hypotheses(source, target, config)
         if not candidates:
-            return failure("global registration found no consistent feature matches")
-    best, fine = candidates[0], config
-    if len(candidates) > 1:
+            return failure("global registration found no consistent feature matches", "no-hypothesis")
+    best, fine, margin, shift = candidates[0], config, float("inf"), 0.0
+    if len(candidates) > 1 or (init is None and config.min_axis_margin is not None):
         # Refine hypotheses on the coarse clouds (cheap), then only the best at full
         # resolution: score = fitness − rmse / d (both 0…1), so a flip that fits part of the arm loses.
         coarse_cfg = _coarse_config(config)
         d = coarse_cfg.icp_distances[-1]
-        d_fine = config.icp_distances[-1]
-        tgt_pts, tgt_nrm = np.asarray(target.full.points), np.asarray(target.full.normals)
-        src_pts = np.asarray(source.coarse.points)
-        best_score = -np.inf
-        for T0 in candidates:
-            T, _, _, _ = icp(source.coarse, target.coarse, T0, coarse_cfg)
-            if config.max_tilt_deg is not None and _tilt_deg(T) > config.max_tilt_deg:
-                continue  # ICP slid it off the table
-            # Judged at the final inlier distance against the full target: at the coarse
-            # distance a flipped partial arm scores as well as the true pose.
-            rmse, fit = _plane_residual(src_pts, tgt_pts, tgt_nrm, T, d_fine, _full_tree(target))
-            score = fit - (rmse / d_fine if np.isfinite(rmse) else 1.0)
-            if score > best_score:
-                best, best_score = (T0 if record else T), score
+        scored = [x for x in (_refine_coarse(T0, source, target, config, coarse_cfg) for T0 in candidates) if x]
+        if not scored:
+            return failure(f"every hypothesis tilts the vertical by more than {config.max_tilt_deg}° after ICP", "tilt")
+        top = max(scored, key=lambda x: x[0])
+        if config.min_axis_margin is not None:
+            scored += [x for x in (_refine_coarse(T0, source, target, config, coarse_cfg)
+                                   for T0 in _axis_shifts(top[1], source, target, config)) if x]
+            top = max(scored, key=lambda x: x[0])
+            margin, shift = _axis_margin(top, scored, np.asarray(source.coarse.points), config.axis_tolerance)
+        best = top[2] if record else top[1]
         if record:
             # From the raw hypothesis, coarse stages first: the record shows ICP's whole convergence.
             stages = sorted(set(coarse_cfg.icp_distances) | set(config.icp_distances), reverse=True)
@@ -396,15 +429,86 @@ def align_prepared(
             # The coarse stages already ran on the coarse clouds; finish with the finer ones.
             fine = replace(config, icp_distances=tuple(x for x in config.icp_distances if x < d) or config.icp_distances[-1:])
     T, rmse, fitness, history = icp(source.full, target.full, best, fine, record=record)
+    kind, reason = _judge(T, rmse, fitness, margin, shift, config)
+    return RegistrationResult(T, rmse, fitness, kind is None, history, reason, kind, margin)
+
+
+def _refine_coarse(T0: np.ndarray, source: Prepared, target: Prepared, config: RegistrationConfig,
+                   coarse_cfg: RegistrationConfig) -> tuple[float, np.ndarray, np.ndarray] | None:
+    """(score, T after coarse ICP, T0), or None if ICP slid it off the table (tilt prior).
+
+    Judged at the final inlier distance against the full target: at the coarse distance
+    a flipped partial arm scores as well as the true pose."""
+    T, _, _, _ = icp(source.coarse, target.coarse, T0, coarse_cfg)
     if config.max_tilt_deg is not None and _tilt_deg(T) > config.max_tilt_deg:
-        return RegistrationResult(T, rmse, fitness, False, history,
-                                  f"result tilts the vertical by {_tilt_deg(T):.1f}° > {config.max_tilt_deg}°")
-    reason = ""
+        return None
+    d_fine = config.icp_distances[-1]
+    rmse, fit = _plane_residual(np.asarray(source.coarse.points), np.asarray(target.full.points),
+                                np.asarray(target.full.normals), T, d_fine, _full_tree(target))
+    return fit - (rmse / d_fine if np.isfinite(rmse) else 1.0), T, T0
+
+
+def _principal_axis(points: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    c = points.mean(axis=0)
+    q = points - c
+    return c, np.linalg.eigh(q.T @ q)[1][:, -1]
+
+
+def _axis_shifts(T: np.ndarray, source: Prepared, target: Prepared, config: RegistrationConfig,
+                 n_best: int = 3, max_points: int = 200) -> list[np.ndarray]:
+    """T moved along the source's principal axis (in the target frame) by every
+    `upright_step` over the target's extent; the `n_best` local maxima of the overlap
+    profile (fraction of subsampled source points within 1.5 voxels of the target)
+    away from T itself."""
+    src = np.asarray(source.coarse.points)
+    sub = src[:: max(1, len(src) // max_points)]
+    moved = sub @ T[:3, :3].T + T[:3, 3]
+    c, a = _principal_axis(moved)
+    s_t = (np.asarray(target.coarse.points) - c) @ a
+    step = config.upright_step
+    shifts = np.arange(np.floor(s_t.min() / step) * step, s_t.max() + step, step)
+    dist, _ = _coarse_tree(target).query((moved[None] + shifts[:, None, None] * a).reshape(-1, 3),
+                                         distance_upper_bound=1.5 * config.voxel)
+    hits = np.isfinite(dist).reshape(len(shifts), -1).mean(axis=1)
+    pad = np.r_[-1.0, hits, -1.0]
+    peak = (pad[1:-1] >= pad[:-2]) & (pad[1:-1] >= pad[2:]) & (np.abs(shifts) > config.axis_tolerance) & (hits > 0)
+    order = np.flatnonzero(peak)[np.argsort(-hits[peak], kind="stable")][:n_best]
+    out = []
+    for k in order:
+        Ts = T.copy()
+        Ts[:3, 3] += shifts[k] * a
+        out.append(Ts)
+    return out
+
+
+def _axis_margin(top, scored, src: np.ndarray, tolerance: float) -> tuple[float, float]:
+    """(score margin, shift m) of the best-scoring pose that ends more than `tolerance`
+    from `top` along the source's principal axis; (inf, 0) if there is none."""
+    moved = src @ top[1][:3, :3].T + top[1][:3, 3]
+    c, a = _principal_axis(moved)
+    best_other, shift = -np.inf, 0.0
+    for score, T, _ in scored:
+        s = float((src.mean(axis=0) @ T[:3, :3].T + T[:3, 3] - c) @ a)
+        if abs(s) > tolerance and score > best_other:
+            best_other, shift = score, s
+    return (float(top[0] - best_other), shift) if np.isfinite(best_other) else (float("inf"), 0.0)
+
+
+def _judge(T, rmse, fitness, margin, shift, config: RegistrationConfig) -> tuple[str | None, str]:
+    """(failure kind or None, reason) of a registration result against the checks of `config`."""
+    if config.max_tilt_deg is not None and _tilt_deg(T) > config.max_tilt_deg:
+        return "tilt", f"result tilts the vertical by {_tilt_deg(T):.1f}° > {config.max_tilt_deg}°"
     if fitness < config.min_fitness:
-        reason = f"fitness {fitness:.2f} < {config.min_fitness}"
-    elif not rmse <= config.max_rmse:
-        reason = f"rmse {rmse * 1e3:.2f} mm > {config.max_rmse * 1e3:.2f} mm"
-    return RegistrationResult(T, rmse, fitness, not reason, history, reason)
+        return "overlap", f"overlap {fitness:.2f} < {config.min_fitness}"
+    if not rmse <= config.max_rmse:
+        return "residual", f"rmse {rmse * 1e3:.2f} mm > {config.max_rmse * 1e3:.2f} mm"
+    if config.clean_rmse is not None and rmse > config.max_rmse_ratio * config.clean_rmse:
+        return "residual", (f"residual {rmse / config.clean_rmse:.1f}x the clean level ({rmse * 1e3:.2f} mm vs "
+                            f"{config.clean_rmse * 1e3:.2f} mm; at most {config.max_rmse_ratio}x)")
+    if config.min_axis_margin is not None and margin < config.min_axis_margin:
+        return "ambiguous-axis", (f"ambiguous along the arm's axis: a pose {shift * 1e3:+.0f} mm along it scores within "
+                                  f"{max(margin, 0.0):.3f} of the best (margin needed {config.min_axis_margin})")
+    return None, ""
 
 
 def _coarse_config(config: RegistrationConfig) -> RegistrationConfig:

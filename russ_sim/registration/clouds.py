@@ -4,7 +4,7 @@ CT template: uniform (Poisson-disk) samples of the phantom's skin and artery mes
 the CT frame — the phantom frame {ph} (the "CT" is a label volume of the phantom file).
 Camera cloud: depth pixels inside the arm mask's bounding box, back-projected and moved
 into {b} with the hand–eye estimate; the support plane (board / table) and everything
-under it is removed by a RANSAC plane fit to the support layer, points higher than a
+under it is removed by a seeded RANSAC plane fit (`ransac.fit_plane`) to the support layer, points higher than a
 bound above it (the robot's arm) by a height filter; then voxel downsampling.
 """
 
@@ -19,6 +19,7 @@ import numpy as np
 import open3d as o3d
 
 from russ_sim.phantom.files import artery_mesh_path, skin_mesh_path
+from russ_sim.registration.ransac import PLANE_SEED, fit_plane
 from russ_sim.sensors.camera import depth_to_points
 from russ_sim.transforms import apply
 
@@ -87,9 +88,11 @@ class CameraCloudConfig:
     max_height: float = 0.11
     voxel: float = 0.002
     min_points: int = 50
-    seed: int = 0
+    seed: int = PLANE_SEED  # of the plane fit's samples (the fit is a pure function of the frame)
 
     def __post_init__(self) -> None:
+        if self.plane_iterations < 1:
+            raise ValueError(f"plane_iterations must be >= 1, got {self.plane_iterations!r}")
         for name in ("plane_threshold", "plane_clearance", "max_height"):
             if not getattr(self, name) > 0:
                 raise ValueError(f"{name} must be > 0 m, got {getattr(self, name)!r}")
@@ -110,7 +113,7 @@ def _support_plane(points: np.ndarray, config: CameraCloudConfig, max_tilt_deg: 
     The table is horizontal in {b}, so the support shows as a sharp peak in the histogram
     of point heights; the arm's surface spreads over ~90 mm and makes none. Of the peaks
     within 30 mm of the lowest dense layer (≥ 2 % of the points in 2 mm), the highest is taken (the phantom's board on the
-    table, when both are in the box). A RANSAC plane (Open3D) fitted to the points of
+    table, when both are in the box). A seeded RANSAC plane fitted to the points of
     that layer gives its exact tilt; a fit tilted more than `max_tilt_deg` (too few
     support points: the arm's flank won) falls back to the horizontal plane of the layer.
     """
@@ -127,11 +130,10 @@ def _support_plane(points: np.ndarray, config: CameraCloudConfig, max_tilt_deg: 
     near = points[np.abs(z - layer) < 2 * config.plane_threshold]
     plane = np.array([0.0, 0.0, 1.0, -layer])
     if len(near) >= 3:
-        o3d.utility.random.seed(config.seed)
-        found, _ = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(near)).segment_plane(
-            config.plane_threshold, 3, config.plane_iterations)
-        fit = np.asarray(found, dtype=np.float64)
-        fit /= np.linalg.norm(fit[:3])
+        try:
+            fit, _ = fit_plane(near, config.plane_threshold, config.plane_iterations, config.seed)
+        except ValueError:  # a collinear layer (one scan line): no tilt to measure
+            return plane
         fit = fit if fit[2] > 0 else -fit
         if fit[2] >= np.cos(np.radians(max_tilt_deg)):
             plane = fit
@@ -201,18 +203,18 @@ def camera_cloud(
 
 
 def rays_on_depth_plane(pixels_px: np.ndarray, polygon_px: np.ndarray, depth: np.ndarray, K: np.ndarray, what: str,
-                        min_pixels: int, threshold: float, iterations: int) -> np.ndarray:
-    """Where the camera rays through `pixels_px` (N, 2) meet the plane fitted (RANSAC,
-    Open3D) to the valid depth pixels inside the integer polygon `polygon_px`: points (N, 3)
-    in {c}. Sub-pixel corners get the plane's depth, not one noisy pixel's."""
+                        min_pixels: int, threshold: float, iterations: int, seed: int = PLANE_SEED) -> np.ndarray:
+    """Where the camera rays through `pixels_px` (N, 2) meet the plane fitted (seeded
+    RANSAC, `ransac.fit_plane`) to the valid depth pixels inside the integer polygon
+    `polygon_px`: points (N, 3) in {c}. Sub-pixel corners get the plane's depth, not one
+    noisy pixel's."""
     mask = np.zeros(depth.shape, dtype=np.uint8)
     cv2.fillConvexPoly(mask, np.asarray(polygon_px, dtype=np.int32), 1)
     pts = depth_to_points(depth, K, mask > 0)
     if len(pts) < min_pixels:
         raise ValueError(f"only {len(pts)} valid depth pixels on the {what}; need {min_pixels}")
-    o3d.utility.random.seed(0)
-    plane, _ = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(pts)).segment_plane(threshold, 3, iterations)
-    n, d = np.asarray(plane[:3]), float(plane[3])
+    plane, _ = fit_plane(pts, threshold, iterations, seed)
+    n, d = plane[:3], float(plane[3])
     px = np.atleast_2d(np.asarray(pixels_px, dtype=np.float64))
     rays = np.column_stack([(px[:, 0] - K[0, 2]) / K[0, 0], (px[:, 1] - K[1, 2]) / K[1, 1], np.ones(len(px))])
     return rays * (-d / (rays @ n))[:, None]

@@ -25,7 +25,12 @@ from russ_sim.transforms import invert
 
 # The phantom lies on the table: a hypothesis tilting its vertical by more than this is a
 # symmetric false optimum (upside down, rolled about its axis).
-CT_CONFIG = RegistrationConfig(max_tilt_deg=20.0, min_fitness=0.6, max_rmse=0.002, icp_distances=(0.010, 0.005, 0.003))
+# clean_rmse: correct registrations of the default (5-frame, noisy) camera cloud end at
+# 0.37–0.47 mm, whole or cropped; a 40 % crop slid 224 mm along the arm ended at 1.38 mm.
+# min_axis_margin: correct ones kept a score margin >= 0.23 over any pose elsewhere along
+# the arm's axis; the slid one 0.017 (icp-crop sweep, poses 2400–2403; scripts/eval_registration.py).
+CT_CONFIG = RegistrationConfig(max_tilt_deg=20.0, min_fitness=0.6, max_rmse=0.002, icp_distances=(0.010, 0.005, 0.003),
+                               clean_rmse=0.45e-3, max_rmse_ratio=2.5, min_axis_margin=0.1)
 
 
 class CTRegistration(NamedTuple):
