@@ -244,8 +244,8 @@ def test_checkpoint_with_non_finite_weights_is_refused(tmp_path):
 
     good = write(tmp_path / "good.pt", torch.ones(2, 3))
     assert torch.equal(read_checkpoint(good, "bmode_unet")["state_dict"]["enc.weight"], torch.ones(2, 3))
-    for bad_value in (math.nan, math.inf, -math.inf):
-        w = torch.ones(2, 3)
+    for bad_value, dtype in ((math.nan, torch.float32), (math.inf, torch.float64), (-math.inf, torch.bfloat16)):
+        w = torch.ones(2, 3, dtype=dtype)
         w[1, 2] = bad_value
         path = write(tmp_path / "bad.pt", w)
         with pytest.raises(CheckpointError, match=rf"checkpoint {path}: tensor 'enc.weight' holds 1 NaN/inf value\(s\) of 6"):

@@ -10,6 +10,7 @@ from __future__ import annotations
 from pathlib import Path
 from typing import Any
 
+import numpy as np
 import torch
 
 from russ_sim.atomic import atomic_path
@@ -63,10 +64,11 @@ def read_checkpoint(path: Path, arch: str) -> dict[str, Any]:
             raise CheckpointError(f"checkpoint {path} lacks {key!r}; {remedy}")
     for name, t in blob["state_dict"].items():  # a NaN weight would load and give empty masks
         if isinstance(t, torch.Tensor) and t.is_floating_point():
-            bad = int((~torch.isfinite(t)).sum())
-            if bad:
-                raise CheckpointError(f"checkpoint {path}: tensor {name!r} holds {bad} NaN/inf value(s) of "
-                                      f"{t.numel()}; {remedy}")
+            # numpy's test: ~1 ms for a net here, torch's per-tensor calls take tens of ms
+            finite = np.isfinite((t.float() if t.dtype == torch.bfloat16 else t).numpy())
+            if not finite.all():
+                raise CheckpointError(f"checkpoint {path}: tensor {name!r} holds {finite.size - int(finite.sum())} "
+                                      f"NaN/inf value(s) of {finite.size}; {remedy}")
     return blob
 
 
