@@ -79,15 +79,14 @@ class ScanEnv(gym.Env):
         self._pending: dict = {}  # stream: its exposed frame (in-process) or None (in the sensor process)
         self._server = None
         self.ultrasound = UltrasoundProbe(self.model, UltrasoundConfig(fps=c.control_hz / c.ultrasound_every))
+        self._viewer = None
         # a daemonic process (e.g. an AsyncVectorEnv worker) may not start one: in-process then
         if c.sensor_process and not mp.current_process().daemon:
-            from russ_sim.sensors.server import SensorServer
-
-            cam, still = (None if x is None else x.config for x in (self.camera, self.still_camera))
-            self._server = SensorServer(cam, still, self.ultrasound.config, c.ground_truth_masks,
-                                        None if self.camera is None else self.camera.K,
-                                        None if self.still_camera is None else self.still_camera.K)
-        self._viewer = None
+            try:
+                self._start_server()
+            except BaseException:
+                self.close()  # the cameras' GL contexts; the server released its own blocks
+                raise
         self.observation_space = self._make_observation_space()
         self.action_space = self._make_action_space()
         self._needs_reset = True
@@ -141,7 +140,26 @@ class ScanEnv(gym.Env):
 
     # --- gym API --------------------------------------------------------------------
 
+    def _start_server(self) -> None:
+        from russ_sim.sensors.server import SensorServer
+
+        cam, still = (None if x is None else x.config for x in (self.camera, self.still_camera))
+        self._server = SensorServer(cam, still, self.ultrasound.config, self.config.ground_truth_masks,
+                                    None if self.camera is None else self.camera.K,
+                                    None if self.still_camera is None else self.still_camera.K)
+
     def reset(self, *, seed: int | None = None, options: dict | None = None):
+        if self._server is not None and not self._server.alive:
+            # the sensor process died (SensorProcessError in a step): its frames are lost
+            dead, self._server = self._server, None
+            dead.close()
+            for stream in [s for s in self._pending if self._remote_stream(s)]:
+                del self._pending[stream]
+            try:
+                self._start_server()
+            except BaseException:
+                self._server = dead  # still not alive: the next reset tries again
+                raise
         super().reset(seed=seed)
         m, d, c = self.model, self.data, self.config
         reset_to_home(m, d)
@@ -261,8 +279,12 @@ class ScanEnv(gym.Env):
         return int(self.np_random.integers(2**63)) if stream != "us" else 0  # drawn here, in order
 
     def _remote(self, stream: str) -> bool:
+        return self._server is not None and self._remote_stream(stream)
+
+    @staticmethod
+    def _remote_stream(stream: str) -> bool:
         # the still (1 Hz) renders here: the sensor process has the larger share already
-        return self._server is not None and stream != "still"
+        return stream != "still"
 
     def _render_now(self, stream: str):
         if self.config.sensor_latency_frames == 0:

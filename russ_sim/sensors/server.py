@@ -8,13 +8,21 @@ observed one of its sensor's frame periods after its exposure (TaskConfig.sensor
 
 The server builds its own copy of the scene (`build_model()`): edits of the env's model at
 run time are not seen here. Frames come back through shared memory, one job at a time.
+
+Failures: a sensor process that dies (killed, crashed) makes the next submit/collect raise
+SensorProcessError; close() never raises; the env's reset() starts a new process. The
+shared-memory blocks are unlinked on every path (close, failed start, garbage collection
+of an unclosed server), and the process ends itself when the env's process dies.
 """
 
 from __future__ import annotations
 
 import multiprocessing as mp
 import os
+import threading
+import time
 import traceback
+import weakref
 from multiprocessing.shared_memory import SharedMemory
 
 import numpy as np
@@ -42,8 +50,28 @@ def _views(blocks: dict[str, SharedMemory], layout) -> dict[str, np.ndarray]:
     return {k: np.ndarray(shape, dtype=dt, buffer=blocks[k].buf) for k, (shape, dt) in layout.items()}
 
 
-def _serve(conn, camera, still, us, segmentation, names) -> None:
+START_TIMEOUT_S = 120.0  # building the scene and the renderers takes ~3 s; a loaded machine more
+PARENT_POLL_S = 0.5
+
+
+class SensorProcessError(RuntimeError):
+    """The sensor process died or failed to start; the env's reset() starts a new one."""
+
+
+def _exit_with_parent(parent_pid: int) -> None:
+    """End this process when the env's process is gone: a thread polls the parent pid
+    (a parent-death signal would fire when the creating thread ends, not the process)."""
+    def watch() -> None:
+        while os.getppid() == parent_pid:
+            time.sleep(PARENT_POLL_S)
+        os._exit(1)
+
+    threading.Thread(target=watch, name="russ_sim-sensors-parent-watch", daemon=True).start()
+
+
+def _serve(conn, camera, still, us, segmentation, names, parent_pid: int) -> None:
     """The server's loop: ("render", state, ticks, seeds) → frames into shared memory."""
+    _exit_with_parent(parent_pid)
     os.environ.setdefault("LP_NUM_THREADS", "1")  # one core here; the env's process has the other
     try:
         import mujoco
@@ -67,7 +95,10 @@ def _serve(conn, camera, still, us, segmentation, names) -> None:
         conn.send(("error", traceback.format_exc()))
         return
     while True:
-        msg = conn.recv()
+        try:
+            msg = conn.recv()
+        except EOFError:  # the env's end closed without a stop
+            break
         if msg[0] == "stop":
             break
         try:
@@ -97,45 +128,145 @@ def _serve(conn, camera, still, us, segmentation, names) -> None:
         b.close()
 
 
+def _release(res: dict) -> None:
+    """Stop the process (if alive) and unlink the blocks; never raises. Shared by close()
+    and the garbage-collection finalizer, so it holds no reference to the server. In a
+    forked copy of the env's process it does nothing: the process and blocks are the
+    original's."""
+    if os.getpid() != res["owner"]:
+        return
+    proc, conn, blocks = res["proc"], res["conn"], res["blocks"]
+    try:
+        if proc is not None and proc.is_alive():
+            try:
+                conn.send(("stop",))
+            except OSError:
+                pass
+            proc.join(timeout=5)
+            if proc.is_alive():
+                proc.kill()
+                proc.join(timeout=5)
+    except (OSError, ValueError):
+        pass  # a process object already closed
+    try:
+        conn.close()
+    except OSError:
+        pass
+    for b in blocks.values():
+        try:
+            b.close()
+        except (OSError, BufferError):
+            pass  # a numpy view still exported: the mapping goes with its last view
+        try:
+            b.unlink()
+        except FileNotFoundError:
+            pass
+    blocks.clear()
+
+
 class SensorServer:
     """The sensor process of one env. Streams "camera", "still" and "us" each hold at most
-    one job: `submit(stream, state, seed)`, later `collect(stream)` → RGBDFrame / BModeFrame."""
+    one job: `submit(stream, state, seed)`, later `collect(stream)` → RGBDFrame / BModeFrame.
+    A dead process raises SensorProcessError there; make a new server to go on."""
 
     STREAMS = ("camera", "still", "us")
 
     def __init__(self, camera: CameraConfig | None, still: CameraConfig | None, us: UltrasoundConfig,
-                 segmentation: bool, K_camera: np.ndarray | None, K_still: np.ndarray | None) -> None:
+                 segmentation: bool, K_camera: np.ndarray | None, K_still: np.ndarray | None,
+                 start_timeout_s: float = START_TIMEOUT_S) -> None:
         self._layout = _layout(camera, still, us, segmentation)
-        self._blocks = {k: SharedMemory(create=True, size=max(1, int(np.prod(s)) * np.dtype(d).itemsize))
-                        for k, (s, d) in self._layout.items()}
-        self._view = _views(self._blocks, self._layout)
         self._K = {"camera": K_camera, "still": K_still}
         self._segmentation = segmentation
-        ctx = mp.get_context("spawn")
-        self._conn, child = ctx.Pipe()
-        self._proc = ctx.Process(target=_serve, name="russ_sim-sensors", daemon=True,
-                                 args=(child, camera, still, us, segmentation,
-                                       {k: b.name for k, b in self._blocks.items()}))
-        self._proc.start()
-        child.close()
         self._in_flight: set[str] = set()
         self._done: dict[str, float] = {}  # replies read while waiting for another stream
-        msg = self._conn.recv()
+        self._dead: str | None = None  # why the process is unusable, once it is
+        self._view: dict[str, np.ndarray] = {}
+        ctx = mp.get_context("spawn")
+        self._conn, child = ctx.Pipe()
+        self._res = {"owner": os.getpid(), "proc": None, "conn": self._conn, "blocks": {}}
+        self._blocks = self._res["blocks"]
+        # registered before the first block exists: every later failure path unlinks them
+        self._finalizer = weakref.finalize(self, _release, self._res)
+        try:
+            for k, (shape, dt) in self._layout.items():
+                self._blocks[k] = SharedMemory(create=True, size=max(1, int(np.prod(shape)) * np.dtype(dt).itemsize))
+            self._view = _views(self._blocks, self._layout)
+            self._proc = self._res["proc"] = ctx.Process(
+                target=_serve, name="russ_sim-sensors", daemon=True,
+                args=(child, camera, still, us, segmentation, {k: b.name for k, b in self._blocks.items()},
+                      os.getpid()))
+            self._proc.start()
+            child.close()
+            self._await_ready(start_timeout_s)
+        except BaseException:
+            child.close()
+            self._view = {}
+            self._finalizer()
+            raise
+
+    def _await_ready(self, timeout_s: float) -> None:
+        deadline = time.monotonic() + timeout_s
+        while not self._conn.poll(0.1):
+            if not self._proc.is_alive():
+                raise SensorProcessError(f"the sensor process (pid {self._proc.pid}) died at start "
+                                         f"with exit code {self._proc.exitcode} before it was ready")
+            if time.monotonic() > deadline:
+                raise SensorProcessError(f"the sensor process (pid {self._proc.pid}) was not ready "
+                                         f"within {timeout_s:.0f} s")
+        try:
+            msg = self._conn.recv()
+        except (EOFError, OSError):
+            self._proc.join(timeout=5)
+            raise SensorProcessError(f"the sensor process (pid {self._proc.pid}) died at start "
+                                     f"with exit code {self._proc.exitcode} before it was ready") from None
         if msg[0] != "ready":
-            self._cleanup()
-            raise RuntimeError(f"the sensor process failed to start:\n{msg[1]}")
+            raise SensorProcessError(f"the sensor process failed to start:\n{msg[1]}")
+
+    @property
+    def pid(self) -> int | None:
+        return self._proc.pid
+
+    @property
+    def alive(self) -> bool:
+        """False once the process died or the server was closed."""
+        return self._dead is None and bool(self._blocks) and self._proc.is_alive()
+
+    def _died(self, cause: BaseException) -> SensorProcessError:
+        self._proc.join(timeout=2)
+        code = self._proc.exitcode
+        how = "is still running but its pipe broke" if code is None else (
+            f"was killed by signal {-code}" if code < 0 else f"exited with code {code}")
+        self._dead = (f"the sensor process (pid {self._proc.pid}) {how} ({type(cause).__name__}); "
+                      "its frames are lost: reset() the env to start a new sensor process")
+        self._in_flight.clear()
+        self._done.clear()
+        return SensorProcessError(self._dead)
+
+    def _check_usable(self) -> None:
+        if self._dead is not None:
+            raise SensorProcessError(self._dead)
+        if not self._blocks:
+            raise SensorProcessError("the sensor server is closed")
 
     def submit(self, stream: str, state: tuple, seed: int = 0) -> None:
+        self._check_usable()
         if stream in self._in_flight:
             raise RuntimeError(f"collect() the last {stream!r} frame first")
-        self._conn.send(("render", stream, state, seed))
+        try:
+            self._conn.send(("render", stream, state, seed))
+        except OSError as e:  # BrokenPipeError, ConnectionResetError
+            raise self._died(e) from None
         self._in_flight.add(stream)
 
     def collect(self, stream: str):
+        self._check_usable()
         if stream not in self._in_flight:
             raise RuntimeError(f"no {stream!r} frame submitted")
         while stream not in self._done:
-            kind, which, payload = self._conn.recv()
+            try:
+                kind, which, payload = self._conn.recv()
+            except (EOFError, OSError) as e:
+                raise self._died(e) from None
             if kind != "done":
                 self._in_flight.discard(which)
                 raise RuntimeError(f"the sensor process failed on a {which!r} frame:\n{payload}")
@@ -148,19 +279,9 @@ class SensorServer:
         return RGBDFrame(t, v[f"{stream}_rgb"].copy(), v[f"{stream}_depth"].copy(), seg, self._K[stream])
 
     def close(self) -> None:
-        try:
-            for stream in list(self._in_flight):
-                self.collect(stream)
-            if self._proc.is_alive():
-                self._conn.send(("stop",))
-            self._proc.join(timeout=10)
-        finally:
-            self._cleanup()
-
-    def _cleanup(self) -> None:
-        if self._proc.is_alive():
-            self._proc.terminate()
-        for b in self._blocks.values():
-            b.close()
-            b.unlink()
-        self._blocks = {}
+        """Stop the process and release the shared memory; never raises (frames still in
+        flight are dropped)."""
+        self._in_flight.clear()
+        self._done.clear()
+        self._view = {}  # the numpy views must go before their blocks can close
+        self._finalizer()
