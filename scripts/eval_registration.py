@@ -103,6 +103,7 @@ def moves(rig: rx.Rig, T_base_ct: np.ndarray, n: int, seed: int, marker_every: i
         rot = rx.rotation_deg(invert(T_mc_true) @ est.T_mc)
         mapped = map_trajectory(traj, est.T_mc, start=len(traj.positions) // 2)
         row = dict(move=[move[0] * 1e3, move[1] * 1e3, move[2]], success=est.result.success, reason=est.result.reason,
+                   failure=est.result.failure, axis_margin=est.result.axis_margin,
                    fitness=est.result.fitness, rmse_mm=est.result.rmse * 1e3, fallback=est.used_fallback,
                    artery_err_max_mm=err.max() * 1e3, artery_err_mean_mm=err.mean() * 1e3, rot_err_deg=rot,
                    time_ms=dt * 1e3, mapped_poses=len(mapped.positions))
@@ -181,12 +182,16 @@ def crops(rig: rx.Rig) -> dict:
         ct = register_ct(CameraCloud(pts, cloud.plane, cloud.n_bbox, cloud.viewpoint), config=crop_config())
         _, mx, rot = rx.artery_error(ct.T_base_ct, T_true)
         E = invert(T_true) @ ct.T_base_ct
+        trans = np.linalg.norm(E[:3, 3]) * 1e3
         out[name] = dict(points=len(pts), success=ct.result.success, rmse_mm=ct.result.rmse * 1e3,
+                         fitness=ct.result.fitness, failure=ct.result.failure, axis_margin=ct.result.axis_margin,
                          icp_iterations=len(ct.result.rmse_history), rot_err_deg=rot,
-                         trans_err_mm=np.linalg.norm(E[:3, 3]) * 1e3, artery_err_max_mm=mx * 1e3)
+                         trans_err_mm=trans, artery_err_max_mm=mx * 1e3,
+                         silent=bool(ct.result.success and (trans > 5.0 or rot > 2.0)))
         print(f"crop {name:8s}: {len(pts)} pts, success {ct.result.success}, final RMSE {ct.result.rmse * 1e3:.3f} mm after "
-              f"{len(ct.result.rmse_history)} ICP it., true error {rot:.2f} deg / {out[name]['trans_err_mm']:.2f} mm, "
-              f"artery max {mx * 1e3:.2f} mm {ct.result.reason}")
+              f"{len(ct.result.rmse_history)} ICP it., fitness {ct.result.fitness:.2f}, axis margin "
+              f"{ct.result.axis_margin:.3f}, true error {rot:.2f} deg / {trans:.2f} mm, artery max {mx * 1e3:.2f} mm"
+              + (" SILENT FAILURE" if out[name]["silent"] else "") + f" {ct.result.reason}")
     return out
 
 

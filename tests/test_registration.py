@@ -254,3 +254,175 @@ def test_average_depth_keeps_pixels_valid_in_every_frame():
         average_depth([a, np.ones((3, 5), np.float32)])
     with pytest.raises(ValueError, match="at least one"):
         average_depth([])
+
+
+# --- repeatability: every random draw seeded, no thread-order sums -----------------------
+def test_fit_plane_recovers_a_known_plane_among_outliers():
+    from russ_sim.registration.ransac import fit_plane
+
+    rng = np.random.default_rng(4)
+    n = np.array([0.1, -0.2, 1.0]) / np.linalg.norm([0.1, -0.2, 1.0])
+    xy = rng.uniform(-0.1, 0.1, (2000, 2))
+    on = np.column_stack([xy, (0.8 - n[0] * xy[:, 0] - n[1] * xy[:, 1]) / n[2]]) + rng.normal(0, 0.0005, (2000, 1)) * n
+    pts = np.vstack([on, rng.uniform(-0.1, 0.1, (800, 3)) + [0, 0, 0.75]])  # 29 % outliers
+    plane, inliers = fit_plane(pts, 0.002, 200)
+    plane = plane if plane[2] > 0 else -plane
+    assert np.degrees(np.arccos(plane[:3] @ n)) < 0.2 and abs(plane[3] + 0.8) < 5e-4
+    assert inliers[:2000].mean() > 0.99 and inliers[2000:].mean() < 0.1
+    again = [fit_plane(pts, 0.002, 200)[0] for _ in range(3)]
+    assert all(np.array_equal(a, again[0]) for a in again)
+    with pytest.raises(ValueError, match="threshold"):
+        fit_plane(pts, 0.0, 200)
+    with pytest.raises(ValueError, match=r"\(N >= 3, 3\)"):
+        fit_plane(pts[:2], 0.002, 200)
+
+
+def test_detect_marker_and_its_plane_fit_repeat_exactly(rig):
+    """One still, ten detections: bit-identical (Open3D's segment_plane gave 3 answers in 30)."""
+    from russ_sim.registration.clouds import rays_on_depth_plane
+
+    rig.place()
+    rig.marker()  # builds the 2048x1536 marker camera
+    frame = rig._marker_camera.capture(rig.data, np.random.default_rng(11))
+    runs = [detect_marker(frame.rgb, frame.depth, frame.K, rig.T_base_camera) for _ in range(10)]
+    for r in runs[1:]:
+        for a, b in zip(runs[0], r):
+            assert np.array_equal(a, b)
+    assert np.linalg.norm(runs[0].position_base - rig.marker_true()) < 2e-3
+    quad = np.rint(runs[0].corners_px).astype(np.int32)
+    rays = [rays_on_depth_plane(runs[0].corners_px, quad, frame.depth, frame.K, "marker", 20, 0.003, 200)
+            for _ in range(10)]
+    assert all(np.array_equal(rays[0], x) for x in rays[1:])
+
+
+def test_handeye_repeats_exactly(handeye):
+    """The whole calibration (plane fit of the board, touch sequence, rigid fit) run again."""
+    from russ_sim.registration.handeye import corners_in_camera
+
+    again, T_true = calibrate_in_twin(seed=3)
+    assert np.array_equal(again.T_base_camera, handeye[0].T_base_camera)
+    assert np.array_equal(again.corners_camera, handeye[0].corners_camera)
+    assert np.array_equal(T_true, handeye[1])
+    px = np.array([[500.0, 400.0], [520.0, 410.0], [510.0, 430.0]])
+    depth = np.full((768, 1024), 1.2, np.float32)
+    K = np.array([[800.0, 0, 512], [0, 800.0, 384], [0, 0, 1]])
+    pts = [corners_in_camera(px, depth, K) for _ in range(3)]
+    assert all(np.array_equal(pts[0], p) for p in pts) and np.allclose(pts[0][:, 2], 1.2, atol=1e-6)
+
+
+_REGISTER_HASH = """
+import hashlib, sys, numpy as np, open3d as o3d
+from scipy.spatial.transform import Rotation
+from russ_sim.registration import register_clouds, skin_template
+from russ_sim.transforms import apply, make_transform
+o3d.utility.set_max_threads(int(sys.argv[1]))
+a = skin_template(n_points=4000, seed=1)
+view = np.array([0.5, 0.0, 0.85]) / np.linalg.norm([0.5, 0.0, 0.85])
+src = a.points[a.normals @ view > 0.2]
+T = make_transform(Rotation.from_euler("zx", [65.0, 4.0], degrees=True).as_matrix(), np.array([0.05, -0.03, 0.01]))
+b = skin_template(n_points=4000, seed=2).points
+tgt = apply(T, b) + np.random.default_rng(0).normal(0, 0.0003, b.shape)
+print(hashlib.sha256(register_clouds(src, tgt).T_target_source.tobytes()).hexdigest())
+"""
+
+
+def test_register_clouds_is_bit_identical_across_calls_processes_and_threads():
+    import hashlib
+    import subprocess
+    import sys
+
+    import open3d as o3d
+
+    a = skin_template(n_points=4000, seed=1)
+    view = np.array([0.5, 0.0, 0.85]) / np.linalg.norm([0.5, 0.0, 0.85])
+    src = a.points[a.normals @ view > 0.2]
+    T = make_transform(Rotation.from_euler("zx", [65.0, 4.0], degrees=True).as_matrix(), np.array([0.05, -0.03, 0.01]))
+    b = skin_template(n_points=4000, seed=2).points
+    tgt = apply(T, b) + np.random.default_rng(0).normal(0, 0.0003, b.shape)
+    first = register_clouds(src, tgt).T_target_source
+    assert np.array_equal(first, register_clouds(src, tgt).T_target_source)
+    here = hashlib.sha256(first.tobytes()).hexdigest()
+    threads = o3d.utility.get_max_threads()
+    o3d.utility.set_max_threads(1)
+    try:
+        assert np.array_equal(first, register_clouds(src, tgt).T_target_source), "1 thread gave another T"
+    finally:
+        o3d.utility.set_max_threads(threads)
+    out = subprocess.run([sys.executable, "-c", _REGISTER_HASH, "2"], capture_output=True, text=True,
+                         check=True, timeout=120).stdout.split()
+    assert out[-1] == here, "another process (2 threads) gave another T"
+
+
+def test_feature_ransac_recovers_a_known_transform_and_repeats():
+    from russ_sim.registration.ransac import match_features
+
+    rng = np.random.default_rng(2)
+    src = rng.uniform(-0.05, 0.05, (120, 3))
+    T = make_transform(Rotation.from_euler("zyx", [40.0, 10.0, -5.0], degrees=True).as_matrix(), np.array([0.1, 0.0, 0.02]))
+    tgt = apply(T, src) + rng.normal(0, 2e-4, src.shape)
+    feats = rng.normal(size=(120, 33))
+    src_feats = feats.copy()
+    src_feats[:70] = rng.normal(size=(70, 33))  # 70 of 120 matches are wrong
+    found = match_features(src, tgt, src_feats, feats, 0.003, 0.9, 3000, 2, seed=5)
+    assert rx.rotation_deg(invert(T) @ found.transforms[0]) < 0.2
+    assert np.linalg.norm(found.transforms[0][:3, 3] - T[:3, 3]) < 1e-3
+    again = match_features(src, tgt, src_feats, feats, 0.003, 0.9, 3000, 2, seed=5)
+    assert np.array_equal(found.transforms, again.transforms)
+
+
+# --- never a silent wrong answer ---------------------------------------------------------------
+def _tube(length: float, tapered: bool, n: int, rng) -> np.ndarray:
+    """Upper half of a horizontal tube along x on the table: radius 3 cm, or tapered from
+    2 to 5 cm (a slide along the axis changes the radius: pinned)."""
+    x = rng.uniform(0, length, n)
+    phi = rng.uniform(0.15 * np.pi, 0.85 * np.pi, n)
+    r = 0.02 + 0.1 * x if tapered else np.full(n, 0.03)
+    return np.column_stack([x, r * np.cos(phi), r * np.sin(phi) + r]) + rng.normal(0, 2e-4, (n, 3))
+
+
+def test_a_piece_of_a_straight_tube_is_reported_ambiguous_along_its_axis():
+    """A 6 cm piece of a straight tube fits anywhere along it: a failure that says so,
+    never a success; of a tapered tube the same check passes at the true place."""
+    from russ_sim.registration import RegistrationConfig
+
+    rng = np.random.default_rng(8)
+    cfg = RegistrationConfig(max_tilt_deg=20.0, min_fitness=0.6, ransac_hypotheses=0, min_axis_margin=0.1)
+    for tapered in (False, True):
+        target = _tube(0.3, tapered, 12000, rng)
+        source = target[(target[:, 0] > 0.15) & (target[:, 0] < 0.21)]
+        r = register_clouds(source, target, config=cfg)
+        if tapered:
+            assert r.success, r.reason
+            assert np.abs(r.T_target_source[:3, 3]).max() < 2e-3 and r.axis_margin >= 0.1
+        else:
+            assert not r.success and r.failure == "ambiguous-axis" and "ambiguous along the arm's axis" in r.reason
+            assert r.axis_margin < 0.1
+
+
+def test_residual_above_the_clean_level_is_a_failure():
+    from russ_sim.registration import RegistrationConfig
+
+    a = skin_template(n_points=4000, seed=1)
+    b = skin_template(n_points=4000, seed=2).points
+    noisy = a.points + np.random.default_rng(3).normal(0, 0.0008, a.points.shape)
+    near = make_transform(np.eye(3), np.array([0.001, 0.0, 0.0]))
+    ok = register_clouds(noisy, b, global_init=False, init=near, config=RegistrationConfig(clean_rmse=0.8e-3))
+    bad = register_clouds(noisy, b, global_init=False, init=near, config=RegistrationConfig(clean_rmse=0.1e-3))
+    assert ok.success, ok.reason
+    assert not bad.success and bad.failure == "residual" and "x the clean level" in bad.reason
+    assert np.array_equal(ok.T_target_source, bad.T_target_source)
+
+
+def test_slid_crop_of_the_sweep_is_a_reported_failure(rig):
+    """icp-crop pose 2402 at the 40 % crop: 518 points that fit 224 mm along the arm from
+    the truth at 1.38 mm RMSE — reported as a failure (once success=True)."""
+    rig.rng = np.random.default_rng(2402)
+    rig.random_move(np.random.default_rng(2402))
+    cloud = rig.cloud()
+    pts = crop_principal(cloud.points, PAPER_CROPS["40%"])
+    ct = register_ct(CameraCloud(pts, cloud.plane, cloud.n_bbox, cloud.viewpoint), config=crop_config())
+    _, err_max, rot = rx.artery_error(ct.T_base_ct, rig.T_base_phantom())
+    if err_max > 5e-3 or rot > 2.0:
+        assert not ct.result.success
+        assert ct.result.failure in ("residual", "ambiguous-axis", "overlap"), ct.result.reason
+    rig.place()

@@ -124,8 +124,11 @@ def _crop_run(spec: dict, tiny: bool) -> tuple[dict, dict]:
         pts = crop_principal(cloud.points, keep)
         t0 = time.perf_counter()
         ct = register_ct(CameraCloud(pts, cloud.plane, cloud.n_bbox, cloud.viewpoint), config=crop_config())
-        out[name] = {"points": len(pts), "success": bool(ct.result.success), "rmse_mm": 1e3 * float(ct.result.rmse),
-                     "icp_iterations": len(ct.result.rmse_history), "time_ms": 1e3 * (time.perf_counter() - t0),
+        r = ct.result
+        out[name] = {"points": len(pts), "success": bool(r.success), "rmse_mm": 1e3 * float(r.rmse),
+                     "fitness": float(r.fitness), "failure": r.failure, "reason": r.reason,
+                     "axis_margin": float(r.axis_margin) if np.isfinite(r.axis_margin) else None,
+                     "icp_iterations": len(r.rmse_history), "time_ms": 1e3 * (time.perf_counter() - t0),
                      **_pose_error(rig, ct.T_base_ct)}
     return out, {"crops": {k: list(v) for k, v in PAPER_CROPS.items()}, "registration": _config_dict(crop_config()),
                  "mask": "ground-truth arm segmentation"}

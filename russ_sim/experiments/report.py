@@ -91,18 +91,42 @@ def _icp_convergence(rows: list[dict], out: Path) -> list[str]:
 PAPER_CROP_RESULTS = {"10%": (64, 0.3), "20%": (68, 1.6), "40%": (83, 4.4), "10%+90%": (168, 2.7)}
 
 
+# a registration reported successful but this far from the truth is a silent failure
+SILENT_MM, SILENT_DEG = 5.0, 2.0
+
+
+def _silent(x: dict) -> bool:
+    return bool(x["success"]) and (x["trans_err_mm"] > SILENT_MM or x["rot_err_deg"] > SILENT_DEG)
+
+
 def _icp_crop(rows: list[dict], out: Path) -> list[str]:
     names = list(rows[0]["result"])
-    lines = ["| crop | points | success | ICP iterations | final residual (mm) | true rot. (deg) | true transl. (mm) | "
-             "artery max (mm) | ms | paper: iterations, final MSE (mm) |", "|---|---|---|---|---|---|---|---|---|---|"]
+    lines = ["| crop | points | reported success | silent failures | reported failures | ICP iterations | "
+             "final residual (mm) | true rot. (deg) | true transl. (mm) | artery max (mm) | ms | "
+             "paper: iterations, final MSE (mm) |", "|---|---|---|---|---|---|---|---|---|---|---|---|"]
+    kinds: dict[str, int] = {}
     for n in names:
         c = [r["result"][n] for r in rows]
+        ok = [x for x in c if x["success"]]
+        for x in c:
+            if not x["success"]:
+                k = x.get("failure") or "unknown"
+                kinds[k] = kinds.get(k, 0) + 1
         p = PAPER_CROP_RESULTS.get(n)
-        lines.append(f"| {n} | {_ms([x['points'] for x in c], '.0f')} | {sum(x['success'] for x in c)}/{len(c)} | "
-                     f"{_ms([x['icp_iterations'] for x in c], '.1f')} | {_ms([x['rmse_mm'] for x in c])} | "
-                     f"{_ms([x['rot_err_deg'] for x in c])} | {_ms([x['trans_err_mm'] for x in c])} | "
-                     f"{_ms([x['artery_err_max_mm'] for x in c])} | {np.median([x['time_ms'] for x in c]):.0f} | "
+        lines.append(f"| {n} | {_ms([x['points'] for x in c], '.0f')} | {len(ok)}/{len(c)} | "
+                     f"{sum(_silent(x) for x in c)} | {len(c) - len(ok)} | "
+                     f"{_ms([x['icp_iterations'] for x in c], '.1f')} | {_ms([x['rmse_mm'] for x in ok])} | "
+                     f"{_ms([x['rot_err_deg'] for x in ok])} | {_ms([x['trans_err_mm'] for x in ok])} | "
+                     f"{_ms([x['artery_err_max_mm'] for x in ok])} | {np.median([x['time_ms'] for x in c]):.0f} | "
                      f"{'—' if p is None else f'{p[0]}, {p[1]}'} |")
+    every = [r["result"][n] for r in rows for n in names]
+    silent = [(r["key"], n, r["result"][n]) for r in rows for n in names if _silent(r["result"][n])]
+    lines += ["", f"Residual and true errors over the registrations reported successful. Silent failure: reported "
+              f"success but a true error > {SILENT_MM:g} mm or > {SILENT_DEG:g}°: {len(silent)} of {len(every)} "
+              f"registrations; reported failures {sum(not x['success'] for x in every)}"
+              + (f" ({', '.join(f'{k} {v}' for k, v in sorted(kinds.items()))})" if kinds else "") + "."]
+    lines += [f"- silent: {key} crop {n}: {x['trans_err_mm']:.1f} mm / {x['rot_err_deg']:.2f}° at RMSE "
+              f"{x['rmse_mm']:.2f} mm" for key, n, x in silent]
     fig, ax = _figure(1, 2, figsize=(9, 3.5))
     ax[0].boxplot([[r["result"][n]["rmse_mm"] for r in rows] for n in names], tick_labels=names)
     ax[0].set(ylabel="final ICP residual (mm)", title="residual (what the paper reports)")

@@ -4,8 +4,14 @@ Sec. III-A of the paper: the same descriptor (FPFH) at 0.5, 1.0 and 1.5 × a bas
 points whose descriptor is far from the mean descriptor at every scale are "persistent"
 (Rusu 2008, the rule of PCL's MultiscaleFeaturePersistence, FACTS.md §5); only those are
 matched, pairs are checked for geometric consistency (edge lengths), RANSAC proposes
-transforms and ICP refines them. Open3D does the point-cloud work; the persistence rule
-is written here because Open3D has none.
+transforms and ICP refines them. Open3D does the point-cloud work (normals, FPFH, ICP);
+the persistence rule is written here because Open3D has none, and the RANSAC
+(`ransac.match_features`) because Open3D's is not repeatable.
+
+Success is judged by what catches a wrong answer: the overlap (fitness), the residual
+against the level of a correct registration (`clean_rmse`), and the score margin over
+the best pose elsewhere along the source's principal axis (a cropped arm can slide
+along it); a failure carries its kind (`failure`) and reason.
 
 A near-cylindrical arm has symmetric false optima (180° flips, rolls about its axis), so
 several RANSAC hypotheses are refined and the one with the lowest ICP error wins; an
@@ -405,7 +411,7 @@ def align_prepared(
             candidates += global_hypotheses(source, target, config)
         if not candidates:
             return failure("global registration found no consistent feature matches", "no-hypothesis")
-    best, fine, margin, shift = candidates[0], config, float("inf"), 0.0
+    best, fine, margin, shift, top = candidates[0], config, float("inf"), 0.0, None
     if len(candidates) > 1 or (init is None and config.min_axis_margin is not None):
         # Refine hypotheses on the coarse clouds (cheap), then only the best at full
         # resolution: score = fitness − rmse / d (both 0…1), so a flip that fits part of the arm loses.
@@ -429,6 +435,13 @@ def align_prepared(
             # The coarse stages already ran on the coarse clouds; finish with the finer ones.
             fine = replace(config, icp_distances=tuple(x for x in config.icp_distances if x < d) or config.icp_distances[-1:])
     T, rmse, fitness, history = icp(source.full, target.full, best, fine, record=record)
+    if record and top is not None and _apart(T, top[1], np.asarray(source.coarse.points)):
+        # At full resolution ICP from the raw hypothesis can slide elsewhere than on the
+        # coarse clouds (where the hypothesis was judged): also run it from the judged
+        # pose, and keep the better of the two.
+        alt = icp(source.full, target.full, top[1], fine, record=True)
+        if _final_score(*alt[:3], config) > _final_score(T, rmse, fitness, config):
+            T, rmse, fitness, history = alt
     kind, reason = _judge(T, rmse, fitness, margin, shift, config)
     return RegistrationResult(T, rmse, fitness, kind is None, history, reason, kind, margin)
 
@@ -446,6 +459,21 @@ def _refine_coarse(T0: np.ndarray, source: Prepared, target: Prepared, config: R
     rmse, fit = _plane_residual(np.asarray(source.coarse.points), np.asarray(target.full.points),
                                 np.asarray(target.full.normals), T, d_fine, _full_tree(target))
     return fit - (rmse / d_fine if np.isfinite(rmse) else 1.0), T, T0
+
+
+def _apart(Ta: np.ndarray, Tb: np.ndarray, src: np.ndarray, shift: float = 0.005, angle_deg: float = 2.0) -> bool:
+    """Two poses of `src` more than `shift` apart at its centroid or `angle_deg` in rotation."""
+    c = src.mean(axis=0)
+    cos = np.clip((np.trace(Ta[:3, :3].T @ Tb[:3, :3]) - 1) / 2, -1.0, 1.0)
+    moved = np.linalg.norm((Ta[:3, :3] - Tb[:3, :3]) @ c + Ta[:3, 3] - Tb[:3, 3])
+    return bool(moved > shift or np.degrees(np.arccos(cos)) > angle_deg)
+
+
+def _final_score(T: np.ndarray, rmse: float, fitness: float, config: RegistrationConfig) -> float:
+    """fitness − rmse / final ICP distance; −inf for a pose the tilt prior rejects."""
+    if config.max_tilt_deg is not None and _tilt_deg(T) > config.max_tilt_deg:
+        return -np.inf
+    return fitness - (rmse / config.icp_distances[-1] if np.isfinite(rmse) else 1.0)
 
 
 def _principal_axis(points: np.ndarray) -> tuple[np.ndarray, np.ndarray]:

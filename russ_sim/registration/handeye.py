@@ -66,7 +66,7 @@ def detect_corners(rgb: np.ndarray, board: Chessboard) -> np.ndarray:
 
 def corners_in_camera(corners_px: np.ndarray, depth: np.ndarray, K: np.ndarray, threshold: float = 0.003) -> np.ndarray:
     """3D corners in {c}: rays through the corner pixels meet the board plane fitted
-    (RANSAC, Open3D) to the valid depth pixels inside the corners' hull."""
+    (seeded RANSAC, `ransac.fit_plane`) to the valid depth pixels inside the corners' hull."""
     hull = cv2.convexHull(corners_px.astype(np.float32)).astype(np.int32)
     return rays_on_depth_plane(corners_px, hull, depth, K, "chessboard", 50, threshold, 500)
 
