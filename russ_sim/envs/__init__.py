@@ -3,7 +3,18 @@
 
     russ_sim/MotionAwareScan-v0   envs/motion_aware_scan.yaml: random phantom moves in the sweep
     russ_sim/StaticScan-v0        envs/static_scan.yaml: the phantom stays put
+
+Forked processes: a process forked (without exec) from one that imported russ_sim cannot
+run the env: numba's OpenMP pool (started at import) terminates a forked child at its
+first parallel loop, and MuJoCo's GL contexts and the renderer's threads do not survive
+fork() (a child hangs creating a camera). The entry point refuses such a child at once,
+and an AsyncVectorEnv that is about to fork its workers in the parent, with an error that
+names the fix: the "spawn" start method.
 """
+
+import multiprocessing as _mp
+import os as _os
+import sys as _sys
 
 import gymnasium as gym
 
@@ -12,7 +23,56 @@ ENV_IDS = {
     "russ_sim/StaticScan-v0": "static_scan",
 }
 
+FORK_ERROR = ("russ_sim envs cannot run in a forked process, such as an AsyncVectorEnv worker under the "
+              "start method 'fork' (numba's OpenMP pool, MuJoCo's GL contexts and the renderer's threads do "
+              "not survive fork()); start the workers with spawn, e.g. gym.make_vec(id, num_envs, "
+              "vectorization_mode=\"async\", vector_kwargs={\"context\": \"spawn\"})")
+
+# ScanEnv.metadata, without importing MuJoCo here (tests check the two are equal)
+METADATA = {"render_modes": ["rgb_array", "depth_array"], "render_fps": 25}
+
+_forked = False
+
+
+def _mark_forked() -> None:
+    global _forked
+    _forked = True
+
+
+if hasattr(_os, "register_at_fork"):
+    _os.register_at_fork(after_in_child=_mark_forked)
+
+
+def _async_workers_will_fork() -> bool:
+    """True when this call comes from AsyncVectorEnv.__init__ (its first env, made in the
+    parent) and that vector env starts its workers with fork."""
+    vec = _sys.modules.get("gymnasium.vector.async_vector_env")
+    if vec is None:
+        return False
+    code = vec.AsyncVectorEnv.__init__.__code__
+    frame = _sys._getframe(1)
+    while frame is not None:
+        if frame.f_code is code:
+            method = frame.f_locals.get("context")
+            if method is None:  # the default context: the first of the platform's methods
+                method = _mp.get_start_method(allow_none=True) or _mp.get_all_start_methods()[0]
+            return method == "fork"
+        frame = frame.f_back
+    return False
+
+
+def make_scan_env(**kwargs):
+    """The registered entry point: ScanEnv(**kwargs), refused in a forked process."""
+    if _forked or _async_workers_will_fork():
+        raise RuntimeError(FORK_ERROR)
+    from russ_sim.envs.scan_env import ScanEnv
+
+    return ScanEnv(**kwargs)
+
+
+make_scan_env.metadata = METADATA  # gym.make reads the render modes from the entry point
+
 for _env_id, _task in ENV_IDS.items():
     if _env_id not in gym.registry:
-        gym.register(id=_env_id, entry_point="russ_sim.envs.scan_env:ScanEnv", kwargs={"task": _task},
+        gym.register(id=_env_id, entry_point="russ_sim.envs:make_scan_env", kwargs={"task": _task},
                      disable_env_checker=False)
