@@ -293,7 +293,7 @@ def test_unreachable_ray_address_fails_fast(tmp_path):
         assert time.monotonic() - t0 < 30
     with pytest.raises(ValueError, match="ADDRESS must be local, auto, HOST:PORT"):
         run_sweep("icp-convergence", tmp_path / "ray", episodes=1, tiny=True, ray_address="127.0.0.1")
-    assert not (tmp_path / "ray" / "results.jsonl").exists()  # refused before any episode ran
+    assert not (tmp_path / "ray").exists()  # refused before anything was written
 
 
 def test_bad_results_lines_are_reported_and_rerun(tmp_path, capsys):

@@ -277,7 +277,6 @@ def _ray_map(experiment: str, todo: list[dict], tiny: bool, workers: int, addres
             ray.init(num_cpus=workers, include_dashboard=False, log_to_driver=False,
                      runtime_env={"env_vars": env})
         else:
-            _check_reachable(address)
             ray.init(address=address, log_to_driver=False, runtime_env={"env_vars": env})
     task = ray.remote(num_cpus=1, max_retries=0)(fn)
     pending: list = []
@@ -327,6 +326,8 @@ def run_sweep(experiment: str, out: Path, episodes: int | None = None, workers: 
     n = exp.default_episodes if episodes is None else episodes
     if n < 1:
         raise ValueError(f"episodes must be >= 1, got {n}")
+    if ray_address:
+        _check_reachable(ray_address)  # before any file is written
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
     _check_manifest(out, experiment, tiny)
@@ -339,8 +340,6 @@ def run_sweep(experiment: str, out: Path, episodes: int | None = None, workers: 
               file=sys.stderr)
     failed = []
     if todo:
-        if ray_address:
-            _ray_address(ray_address)  # a malformed address is refused before any work
         # SIGTERM (default action: die at once) stops the workers and leaves the finished
         # episodes on disk; a handler the caller installed is kept
         catch = (threading.current_thread() is threading.main_thread()
