@@ -3,6 +3,7 @@ raises, reset() starts a new one, shared memory is released on every path, it en
 its parent); async vector envs with the default start method; sweep workers that die
 with their driver; Ray's connection timeout and in-flight bound; bad results.jsonl lines."""
 
+import functools
 import gc
 import json
 import os
@@ -134,7 +135,9 @@ def test_close_never_raises_and_releases_memory_on_every_state():
     assert _wait_gone(pid, 5)
 
 
+@functools.lru_cache(maxsize=1)
 def _reset_state():
+    """A state tuple as ScanEnv._state() sends it: the scene at its initial pose."""
     from russ_sim.scene import build_model
 
     m = build_model()
@@ -411,3 +414,19 @@ def test_entry_point_metadata_is_the_envs():
 
     assert METADATA == ScanEnv.metadata and make_scan_env.metadata is METADATA
     assert gym.spec("russ_sim/StaticScan-v0").entry_point == "russ_sim.envs:make_scan_env"
+
+
+def test_hung_sensor_process_is_reported_and_killed():
+    s = SensorServer(None, None, UltrasoundConfig(), False, None, None, reply_timeout_s=1.0)
+    names, pid = [b.name for b in s._blocks.values()], s.pid
+    try:
+        os.kill(pid, signal.SIGSTOP)
+        s.submit("us", _reset_state(), 0)
+        t0 = time.monotonic()
+        with pytest.raises(SensorProcessError, match=f"pid {pid}.* did not answer within 1 s and was killed.*reset"):
+            s.collect("us")
+        assert time.monotonic() - t0 < 5
+        assert _wait_gone(pid, 5) and not s.alive
+    finally:
+        s.close()
+    assert not _shm(names)

@@ -51,6 +51,7 @@ def _views(blocks: dict[str, SharedMemory], layout) -> dict[str, np.ndarray]:
 
 
 START_TIMEOUT_S = 120.0  # building the scene and the renderers takes ~3 s; a loaded machine more
+REPLY_TIMEOUT_S = 60.0  # a frame takes milliseconds: a process silent this long is hung
 PARENT_POLL_S = 0.5
 
 
@@ -173,13 +174,14 @@ class SensorServer:
 
     def __init__(self, camera: CameraConfig | None, still: CameraConfig | None, us: UltrasoundConfig,
                  segmentation: bool, K_camera: np.ndarray | None, K_still: np.ndarray | None,
-                 start_timeout_s: float = START_TIMEOUT_S) -> None:
+                 start_timeout_s: float = START_TIMEOUT_S, reply_timeout_s: float = REPLY_TIMEOUT_S) -> None:
         self._layout = _layout(camera, still, us, segmentation)
         self._K = {"camera": K_camera, "still": K_still}
         self._segmentation = segmentation
         self._in_flight: set[str] = set()
         self._done: dict[str, float] = {}  # replies read while waiting for another stream
         self._dead: str | None = None  # why the process is unusable, once it is
+        self._reply_timeout_s = reply_timeout_s
         self._view: dict[str, np.ndarray] = {}
         ctx = mp.get_context("spawn")
         self._conn, child = ctx.Pipe()
@@ -231,12 +233,16 @@ class SensorServer:
         """False once the process died or the server was closed."""
         return self._dead is None and bool(self._blocks) and self._proc.is_alive()
 
-    def _died(self, cause: BaseException) -> SensorProcessError:
+    def _died(self, cause: BaseException | str) -> SensorProcessError:
         self._proc.join(timeout=2)
         code = self._proc.exitcode
-        how = "is still running but its pipe broke" if code is None else (
-            f"was killed by signal {-code}" if code < 0 else f"exited with code {code}")
-        self._dead = (f"the sensor process (pid {self._proc.pid}) {how} ({type(cause).__name__}); "
+        if isinstance(cause, str):
+            how = cause
+        else:
+            how = "is still running but its pipe broke" if code is None else (
+                f"was killed by signal {-code}" if code < 0 else f"exited with code {code}")
+            how += f" ({type(cause).__name__})"
+        self._dead = (f"the sensor process (pid {self._proc.pid}) {how}; "
                       "its frames are lost: reset() the env to start a new sensor process")
         self._in_flight.clear()
         self._done.clear()
@@ -264,6 +270,9 @@ class SensorServer:
             raise RuntimeError(f"no {stream!r} frame submitted")
         while stream not in self._done:
             try:
+                if not self._conn.poll(self._reply_timeout_s):
+                    self._proc.kill()  # hung: a new process replaces it at reset()
+                    raise self._died(f"did not answer within {self._reply_timeout_s:g} s and was killed")
                 kind, which, payload = self._conn.recv()
             except (EOFError, OSError) as e:
                 raise self._died(e) from None
