@@ -222,6 +222,14 @@ def _children(pid: int) -> dict[int, str]:
     return out
 
 
+def _rss_mb(pid: int) -> float:
+    try:
+        with open(f"/proc/{pid}/statm") as f:
+            return int(f.read().split()[1]) * os.sysconf("SC_PAGE_SIZE") / 1e6
+    except FileNotFoundError:
+        return 0.0
+
+
 @pytest.mark.parametrize("sig", [signal.SIGKILL, signal.SIGTERM], ids=["SIGKILL", "SIGTERM"])
 def test_killed_sweep_leaves_no_worker(tmp_path, sig):
     cmd = [sys.executable, "-m", "russ_sim.cli", "sweep", "icp-convergence", "--episodes", "4", "--tiny",
@@ -236,6 +244,8 @@ def test_killed_sweep_leaves_no_worker(tmp_path, sig):
                 break
             time.sleep(0.2)
         assert len(workers) == 2, f"the sweep's two workers never started: {_children(proc.pid)}"
+        while time.monotonic() < deadline and min(map(_rss_mb, workers)) < 600:
+            time.sleep(0.2)  # into their episodes (the libraries loaded), as a sweep killed mid-way
         children = list(_children(proc.pid))  # the workers and multiprocessing's resource tracker
         os.kill(proc.pid, sig)
         proc.wait(timeout=30)
