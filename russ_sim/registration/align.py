@@ -483,11 +483,12 @@ def _principal_axis(points: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
 
 
 def _axis_shifts(T: np.ndarray, source: Prepared, target: Prepared, config: RegistrationConfig,
-                 n_best: int = 3, max_points: int = 200) -> list[np.ndarray]:
+                 n_best: int = 3, max_points: int = 200, min_overlap: float = 0.8) -> list[np.ndarray]:
     """T moved along the source's principal axis (in the target frame) by every
     `upright_step` over the target's extent; the `n_best` local maxima of the overlap
     profile (fraction of subsampled source points within 1.5 voxels of the target)
-    away from T itself."""
+    away from T itself that keep at least `min_overlap` × T's own overlap (a shift off
+    the target's end cannot compete; refining it would only cost time)."""
     src = np.asarray(source.coarse.points)
     sub = src[:: max(1, len(src) // max_points)]
     moved = sub @ T[:3, :3].T + T[:3, 3]
@@ -498,8 +499,10 @@ def _axis_shifts(T: np.ndarray, source: Prepared, target: Prepared, config: Regi
     dist, _ = _coarse_tree(target).query((moved[None] + shifts[:, None, None] * a).reshape(-1, 3),
                                          distance_upper_bound=1.5 * config.voxel)
     hits = np.isfinite(dist).reshape(len(shifts), -1).mean(axis=1)
+    own = float(np.isfinite(_coarse_tree(target).query(moved, distance_upper_bound=1.5 * config.voxel)[0]).mean())
     pad = np.r_[-1.0, hits, -1.0]
-    peak = (pad[1:-1] >= pad[:-2]) & (pad[1:-1] >= pad[2:]) & (np.abs(shifts) > config.axis_tolerance) & (hits > 0)
+    peak = (pad[1:-1] >= pad[:-2]) & (pad[1:-1] >= pad[2:]) & (np.abs(shifts) > config.axis_tolerance)
+    peak &= (hits > 0) & (hits >= min_overlap * own)
     order = np.flatnonzero(peak)[np.argsort(-hits[peak], kind="stable")][:n_best]
     out = []
     for k in order:
