@@ -25,6 +25,9 @@
       <geom class="probe_visual" type="box" size="0.016 0.028 0.025" pos="0 0 0.035" material="holder"/>
       <geom name="holder_collision" type="box" size="0.02 0.03 0.03" pos="0 0 0.03" group="3"
             contype="1" conaffinity="1"/>
+      <!-- Touch zone of the protective stop: the collision box grown by 5 mm (a contact point
+           lies between the two surfaces, so a penetrating one can sit just outside the geom). -->
+      <site name="holder_touch" type="box" size="0.025 0.035 0.035" pos="0 0 0.03" group="5"/>
       <body name="us_probe" pos="0 0 0.06">
         <!-- Linear probe: 0.15 kg, housing 18 × 46 × 85 mm, cylindrical lens (axis along y). -->
         <inertial pos="0 0 0.04" mass="0.15" diaginertia="1.0e-4 8.5e-5 3.0e-5"/>
@@ -37,7 +40,15 @@
         <geom name="probe_face" type="capsule" size="0.003 0.01875" pos="0 0 0.082" quat="1 1 0 0"
               material="probe_lens" group="2" contype="1" conaffinity="3" condim="1"/>
         <site name="probe" pos="0 0 0.085" size="0.003" rgba="0 0.6 1 1" group="4"/>
+        <!-- Touch zone of the protective stop: housing and face (z 0 … 0.085) grown by 5 mm. -->
+        <site name="probe_touch" type="box" size="0.014 0.028 0.0475" pos="0 0 0.0425" group="5"/>
       </body>
     </body>
   </worldbody>
+  <sensor>
+    <!-- Normal contact force on the probe and on its holder (N), read every physics step by the
+         protective stop (russ_sim.control.safety). -->
+    <touch name="probe_touch" site="probe_touch"/>
+    <touch name="holder_touch" site="holder_touch"/>
+  </sensor>
 </mujoco>

@@ -27,6 +27,7 @@ from russ_sim.control.impedance import (
     robot_index,
     validate_target,
 )
+from russ_sim.control.safety import ProtectiveStop
 from russ_sim.control.wrench import WrenchEstimate, WrenchEstimatorState, estimate_wrench
 
 
@@ -79,6 +80,8 @@ class ControlLoop:
         # Optional callable(data) run before every physics step: the env moves the
         # phantom's mocap body there, so a move is smooth at 1 kHz, not in 10 ms jumps.
         self.before_physics_step = None
+        # Optional ProtectiveStop (control/safety.py): force checked after every physics step.
+        self.protective_stop: ProtectiveStop | None = None
         self.reset()
 
     def reset(self) -> None:
@@ -86,6 +89,8 @@ class ControlLoop:
         self.ctrl_state = ControllerState()
         self.est_state = WrenchEstimatorState()
         self.last: LoopStep | None = None
+        if self.protective_stop is not None:
+            self.protective_stop.reset()
 
     def _log(self, d: mujoco.MjData) -> None:
         if self.ctrl_log is not None and self._log_row < len(self.ctrl_log):
@@ -100,33 +105,41 @@ class ControlLoop:
         q_adr, v_adr, a_adr = self._q.start, self._v.start, int(self._a[0])
         logging = self.ctrl_log is not None
         hook = self.before_physics_step
+        stop = self.protective_stop
+        if stop is not None:
+            stop.start_period()
         for _ in range(n_control):
+            braking = stop is not None and stop.tripped
             if self.last is None:
                 mujoco.mj_forward(m, d)
                 dyn.update(m, d, idx)
                 est = estimate_wrench(m, d, idx, self.est_state, self.control_dt, dyn=dyn)
             else:
                 est = self.last.wrench  # dyn already holds this state (updated after the last step)
-            out = _impedance_torques(
-                m, d, target, self.gains, idx, self.ctrl_state,
-                est.contact_force, self.control_dt, self.q_posture, dyn,
-            )
-            self.ctrl_state = out.state
-            ctrl[a_adr:a_adr + 7] = out.torque
-            if logging:
-                self._log(d)
-            if hook is not None:
-                hook(d)
-            mujoco.mj_step(m, d)
-            # Between law updates: τ = c − K_q q − D_q q̇ (MuJoCo clamps ctrl to the torque limits).
-            c, Kq, Dq = out.hold_constant, out.stiffness_joint, out.damping_joint
-            for _ in range(self.decimation - 1):
-                hold_torque(c, Kq, Dq, qpos, qvel, ctrl, q_adr, v_adr, a_adr)
+            if not braking:
+                out = _impedance_torques(
+                    m, d, target, self.gains, idx, self.ctrl_state,
+                    est.contact_force, self.control_dt, self.q_posture, dyn,
+                )
+                self.ctrl_state = out.state
+                ctrl[a_adr:a_adr + 7] = out.torque
+                c, Kq, Dq = out.hold_constant, out.stiffness_joint, out.damping_joint
+            else:
+                out = self.last.control
+            m_diag = np.diag(dyn.M)[v_adr:v_adr + 7] if stop is not None else None
+            for k in range(self.decimation):
+                if braking:
+                    ctrl[a_adr:a_adr + 7] = stop.brake(d, m_diag)
+                elif k:
+                    # Between law updates: τ = c − K_q q − D_q q̇ (MuJoCo clamps ctrl to the torque limits).
+                    hold_torque(c, Kq, Dq, qpos, qvel, ctrl, q_adr, v_adr, a_adr)
                 if logging:
                     self._log(d)
                 if hook is not None:
                     hook(d)
                 mujoco.mj_step(m, d)
+                if stop is not None:
+                    braking = stop.check(d)  # the braking law acts from the next physics step
             # After mj_step, data's kinematics are those the next law update reads: share them.
             dyn.update(m, d, idx)
             est = estimate_wrench(m, d, idx, est.state, self.control_dt, dyn=dyn)

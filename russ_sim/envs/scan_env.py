@@ -24,6 +24,7 @@ from gymnasium import spaces
 
 from russ_sim.config import TaskConfig, load_task, replace
 from russ_sim.control import ControlLoop, Target
+from russ_sim.control.safety import FLOOR_MARGIN_M, ProtectiveStop, safe_target
 from russ_sim.control.wrench import probe_contact_wrench
 from russ_sim.envs.moves import PlanarPose, PhantomMove, pose_at, sample_moves
 from russ_sim.scene import build_model, park_robot, reset_to_home
@@ -55,6 +56,7 @@ class ScanEnv(gym.Env):
         self.model = build_model()
         self.data = mujoco.MjData(self.model)
         self.loop = ControlLoop(self.model, self.data, control_hz=c.control_hz)
+        self.loop.protective_stop = ProtectiveStop(self.model, self.loop.index, c.safety_force_n)
         self.control_dt = self.loop.control_dt
         self._probe_site = self.model.site("probe").id
         self._phantom_body = self.model.body("phantom").id
@@ -153,6 +155,7 @@ class ScanEnv(gym.Env):
         jitter = rng.uniform(-c.initial_jitter_m, c.initial_jitter_m, 2) if c.initial_jitter_m > 0 else np.zeros(2)
         dyaw = np.radians(rng.uniform(-c.initial_jitter_deg, c.initial_jitter_deg)) if c.initial_jitter_deg > 0 else 0.0
         self._z_phantom = float(pos0[2])
+        self.floor_z = self._z_phantom + FLOOR_MARGIN_M  # the board's top (phantom origin) + margin
         self._initial = PlanarPose(float(pos0[0] + jitter[0]), float(pos0[1] + jitter[1]), float(yaw0 + dyaw))
         self._moves = sample_moves(rng, c, self._initial)
         self._set_phantom(self._initial)
@@ -180,19 +183,25 @@ class ScanEnv(gym.Env):
     def step(self, action):
         if self._needs_reset:
             raise RuntimeError("step() called before reset() or after the episode ended; call reset() first")
-        target = self._target_from_action(action)
-        self._last_target = target
-        step = self.loop.step(target, 1)
+        gains = self.loop.gains
+        touching = self.loop.last is not None and self.loop.last.wrench.contact_force > gains.contact_threshold
+        safe = safe_target(self._target_from_action(action), self.floor_z, gains, touching)
+        self._last_target = safe.target
+        step = self.loop.step(safe.target, 1)
         self._steps += 1
         self._sense()
         contact = float(np.linalg.norm(probe_contact_wrench(self.model, self.data)))
+        stop = self.loop.protective_stop
         terms = self._reward_terms(contact, step.control)
         reward = float(sum(self.config.reward_weights.get(k, 0.0) * v for k, v in terms.items()))
-        terminated = contact > self.config.safety_force_n
+        terminated = stop.tripped or contact > self.config.safety_force_n
         truncated = self.data.time >= self.config.episode_s - 1e-9
         self._needs_reset = terminated or truncated
         info = self._info(reward_terms=terms, contact=contact)
         info["safety_stop"] = bool(terminated)
+        info["protective_stop"] = stop.tripped  # the braking law took over within a physics step
+        info["peak_contact_force"] = stop.peak_n  # N, normal force, max over this step's physics steps
+        info["target_clipped"] = safe.clipped  # lifted out of the floor zone (control/safety.py)
         return self._observation(), reward, bool(terminated), bool(truncated), info
 
     # --- internals ------------------------------------------------------------------
@@ -357,7 +366,8 @@ class ScanEnv(gym.Env):
             progress = x - self._last_progress_x
         self._last_progress_x = x
         force = (1.0 - min(1.0, abs(contact - c.target_force_n) / c.target_force_n)) if touching else 0.0
-        unsafe = contact > c.safety_force_n or control.joint_limit_active or control.clipped_torque
+        unsafe = (contact > c.safety_force_n or self.loop.protective_stop.tripped or control.joint_limit_active
+                  or control.clipped_torque)
         return {"visibility": float(self._vessel_in_view and touching), "progress": float(progress),
                 "force": float(force), "safety": -1.0 if unsafe else 0.0}
 
