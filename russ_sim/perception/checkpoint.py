@@ -1,8 +1,8 @@
 """Checkpoint files of the perception nets: one torch file holding the format version,
 the architecture and its settings, the weights, the training config and the metrics.
 
-Loading checks all of it and fails with one message naming the file, what is wrong and
-how to make a new one, instead of a torch traceback.
+Loading checks all of it (every weight finite, too) and fails with one message naming the
+file, what is wrong and how to make a new one, instead of a torch traceback.
 """
 
 from __future__ import annotations
@@ -10,6 +10,7 @@ from __future__ import annotations
 from pathlib import Path
 from typing import Any
 
+import numpy as np
 import torch
 
 from russ_sim.atomic import atomic_path
@@ -61,6 +62,13 @@ def read_checkpoint(path: Path, arch: str) -> dict[str, Any]:
     for key in ("arch_config", "state_dict", "train_config", "metrics"):
         if not isinstance(blob.get(key), dict):
             raise CheckpointError(f"checkpoint {path} lacks {key!r}; {remedy}")
+    for name, t in blob["state_dict"].items():  # a NaN weight would load and give empty masks
+        if isinstance(t, torch.Tensor) and t.is_floating_point():
+            # numpy's test: ~1 ms for a net here, torch's per-tensor calls take tens of ms
+            finite = np.isfinite((t.float() if t.dtype == torch.bfloat16 else t).numpy())
+            if not finite.all():
+                raise CheckpointError(f"checkpoint {path}: tensor {name!r} holds {finite.size - int(finite.sum())} "
+                                      f"NaN/inf value(s) of {finite.size}; {remedy}")
     return blob
 
 
