@@ -102,7 +102,9 @@ def test_bad_input_is_refused_with_clear_errors():
 
 
 def test_safety_stop_ends_the_episode_and_step_after_it_raises():
-    env = gym.make("russ_sim/StaticScan-v0", safety_force_n=2.0, observe_rgb=False, observe_depth=False)
+    # the desired force may not exceed the safety limit (config), so both are low here
+    env = gym.make("russ_sim/StaticScan-v0", safety_force_n=2.0, max_force_n=2.0, scan_force_n=2.0,
+                   observe_rgb=False, observe_depth=False)
     obs, _ = env.reset(seed=0)
     u = env.unwrapped
     # Press the probe onto the arm (down through the skin point under it) with 5 N.
@@ -112,13 +114,13 @@ def test_safety_stop_ends_the_episode_and_step_after_it_raises():
     R, p = phantom_pose(u.model, u.data)
     point = skin_point(ArmPhantom(), R, p, -0.12, 0.0)
     q = probe_down_quat(R)
-    a = np.concatenate([point - np.array([0, 0, 0.01]), quat_to_rotvec(q), [5.0]])
+    a = np.concatenate([point - np.array([0, 0, 0.01]), quat_to_rotvec(q), [2.0]])
     terminated = False
     for _ in range(600):
         obs, _, terminated, truncated, info = env.step(a)
         if terminated:
             break
-    assert terminated and info["safety_stop"] and info["contact_force"] > 2.0
+    assert terminated and info["safety_stop"] and info["protective_stop"] and info["peak_contact_force"] > 2.0
     with pytest.raises(RuntimeError, match="reset"):
         u.step(a)
     env.close()
