@@ -165,3 +165,48 @@ def test_wait_still_ends_when_the_arm_is_still_or_after_the_timeout(jumping):
     else:  # the history of Eq. 6 (j + averaged frames) fills, then STILL_S of still scores
         history_s = (cfg.dice_lag_frames + 3) * cfg.camera_every * dt
         assert STILL_S <= t - t0 <= STILL_S + history_s + 0.2 and not timeouts
+
+
+@pytest.mark.parametrize("fails", [1, 5])
+def test_doubtful_reregistration_is_recaptured_then_the_sweep_ends_named(fails, monkeypatch):
+    """A re-registration that fails on what fresh depth may change (here: ambiguous along
+    the arm's axis) is retried on newly averaged frames, up to MAX_RECAPTURES times; past
+    that the sweep ends with the failure named, never resumed on the doubtful transform."""
+    import russ_sim.registration as reg
+    from russ_sim.policy import MotionAwarePolicy
+    from russ_sim.policy.motion_aware import MAX_RECAPTURES, Phase
+    from russ_sim.registration.align import RegistrationResult
+
+    calls = []
+
+    def fake_reregister(cloud, T_base_ct, template):
+        calls.append(len(calls))
+        ok = len(calls) > fails
+        result = RegistrationResult(np.eye(4), 4e-4, 0.97, ok, np.zeros(1), "" if ok else "slides 40 mm",
+                                    None if ok else "ambiguous-axis")
+        return reg.MotionEstimate(np.eye(4), np.eye(4), result, False)
+
+    monkeypatch.setattr(reg, "reregister", fake_reregister)
+    cfg = load_task("fast_scan", move_case=1, confidence_correction=False)
+    policy = MotionAwarePolicy(cfg, np.eye(3), np.eye(4), _BandSegmenter(False))
+    policy.T_base_ct = np.eye(4)
+    monkeypatch.setattr(policy, "_cloud", lambda obs, info: np.zeros((10, 3)))
+    policy._break_pose = np.eye(4)
+    t, dt = 30.0, 0.01
+    policy._enter(Phase.REREGISTER, t)
+    obs = {"probe_pose": np.array([0.5, 0.0, 0.3, 1.0, 0.0, 0.0, 0.0]), "wrench": np.zeros(6),
+           "rgb": np.zeros((384, 512, 3), np.uint8), "depth": np.zeros((384, 512), np.float32)}
+    while policy.phase is Phase.REREGISTER and policy._pending_T_mc is None and t < 40.0:
+        t = round(t + dt, 6)
+        policy.act({**obs, "time": np.array([t])}, {})
+    kinds = [e.kind for e in policy.events]
+    retries = kinds.count("reregister_retry")
+    if fails <= MAX_RECAPTURES:
+        assert retries == fails and "reregistered" in kinds and policy._pending_T_mc is not None
+    else:
+        assert retries == MAX_RECAPTURES and len(calls) == MAX_RECAPTURES + 1
+        assert policy.phase is Phase.FINISH and policy.resumed == [False]
+        assert "ambiguous-axis" in policy.failure
+    # every attempt averaged fresh frames: registration_frames camera frames apart
+    gaps = np.diff([e.time for e in policy.events if e.kind in ("reregister_retry", "reregistered", "reregister_failed")])
+    assert np.all(gaps >= (cfg.registration_frames - 1) * cfg.camera_every * dt - 1e-9)

@@ -65,10 +65,11 @@ def _segmenters(config: TaskConfig, env):
 
 def run_episode(seed: int = 0, config: TaskConfig | None = None, out_dir: Path | None = None,
                 progress: bool = True, record: bool = True, max_sim_s: float | None = None,
-                until=None, threads: int = 1) -> EpisodeResult:
+                until=None, threads: int = 1, observe=None) -> EpisodeResult:
     """One episode of `config` from `seed`. max_sim_s cuts it short; `until(policy, env)` ends
     it as soon as it returns True (a sweep that needs only part of the episode). threads:
-    cores torch and numba may use (russ_sim.threads; 1 when episodes run side by side)."""
+    cores torch and numba may use (russ_sim.threads; 1 when episodes run side by side).
+    observe(obs, info) is called after every env step (e.g. russ_sim.golden's frame digests)."""
     from russ_sim.envs.scan_env import ScanEnv
     from russ_sim.policy import MotionAwarePolicy
     from russ_sim.threads import set_compute_threads
@@ -100,6 +101,8 @@ def run_episode(seed: int = 0, config: TaskConfig | None = None, out_dir: Path |
         if len(policy.frames) > n_frames:  # a frame kept from this observation: its ground truth
             us_gt[policy.frames[-1].time] = (info["vessel_in_view"], info["phantom_pose"].copy())
         obs, _, terminated, truncated, info = env.step(action)
+        if observe is not None:
+            observe(obs, info)
         t = float(obs["time"][0])
         trace["time"].append(t)
         trace["contact_force"].append(info["contact_force"])

@@ -43,6 +43,11 @@ MARKER_WAIT_S = 3.0  # longest wait for a full-resolution still to read the mark
 # a re-registration that moves the break point less than this found no move (the trigger
 # catches 5 mm / 3°): a false alarm
 FALSE_ALARM_M, FALSE_ALARM_DEG = 0.002, 1.0
+# A re-registration that fails on what fresh depth can change (residual, overlap, an
+# ambiguous slide along the arm) is retried on newly averaged frames this many times;
+# then the sweep ends with the failure named (never a resume on a doubtful transform).
+MAX_RECAPTURES = 2
+RECAPTURE_FAILURES = ("residual", "overlap", "ambiguous-axis", "no-hypothesis")
 RESUME_BLEND_M = 0.005  # after a move, the scan blends from the break pose into the plan over this path length
 
 
@@ -210,6 +215,7 @@ class MotionAwarePolicy:
         self._phase_t = t
         self._contact_since = self._settled_since = None  # the descent's settling clocks
         self._depths = []
+        self._recaptures = 0  # re-registration attempts of this phase
         if phase is Phase.DESCEND:
             # Eq. 6 compares frames of this scan only: masks from before the robot left and
             # came back (other occlusion, other light on the arm) are no reference.
@@ -584,9 +590,15 @@ class MotionAwarePolicy:
         if self.config.oracle_transform:
             T_mc = self._true_T_base_ct(info) @ invert(self.T_base_ct)
         elif not est.result.success:
-            self.log(t, "reregister_failed", reason=getattr(est.result, "reason", ""))
+            kind = est.result.failure
+            if kind in RECAPTURE_FAILURES and self._recaptures < MAX_RECAPTURES:
+                self._recaptures += 1
+                self.log(t, "reregister_retry", failure=kind, reason=est.result.reason, attempt=self._recaptures)
+                self._depths = []  # average fresh frames of the still arm
+                return
+            self.log(t, "reregister_failed", failure=kind, reason=est.result.reason)
             self.resumed.append(False)
-            return self._end_sweep(t, "re-registration failed")
+            return self._end_sweep(t, f"re-registration failed ({kind}: {est.result.reason})")
         self._pending_T_mc = T_mc
         self._pending_quality = bool(est.result.success and est.result.rmse < 2e-3 and est.result.fitness > 0.9)
         self._phase_t = t
