@@ -45,8 +45,8 @@ class RegistrationConfig:
         feature exceeds alpha × the RMS distance (PCL's rule; PCL's example uses 1.3).
     edge_consistency: pairs of matches must keep their mutual distances within this
         ratio (Open3D's edge-length checker; the paper's "consistency threshold").
-    ransac_iterations / ransac_hypotheses: RANSAC budget per run and number of seeded
-        runs refined by ICP (the best ICP error wins).
+    ransac_iterations / ransac_hypotheses: minimal samples the (seeded) RANSAC draws and
+        the number of distinct hypotheses it passes on to ICP (the best ICP score wins).
     icp_distances: max correspondence distance of each ICP stage (coarse → fine).
     icp_iterations: max iterations per stage; icp_relative: relative change that stops it.
     max_tilt_deg: if set, reject hypotheses whose rotation moves +z more than this.
@@ -301,7 +301,7 @@ def prepare(
 def global_hypotheses(source: Prepared, target: Prepared, config: RegistrationConfig) -> list[np.ndarray]:
     """Seeded RANSAC over persistent-feature matches (`ransac.match_features`, ours:
     Open3D's feature-matching RANSAC is not repeatable) → up to `ransac_hypotheses`
-    distinct candidates T_target_source, most inliers first."""
+    distinct candidates T_target_source, largest overlap first."""
     src = np.asarray(source.key_points.points)
     tgt = np.asarray(target.key_points.points)
     found = match_features(src, tgt, np.asarray(source.key_features.data).T, np.asarray(target.key_features.data).T,

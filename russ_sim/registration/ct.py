@@ -26,9 +26,9 @@ from russ_sim.transforms import invert
 # The phantom lies on the table: a hypothesis tilting its vertical by more than this is a
 # symmetric false optimum (upside down, rolled about its axis).
 # clean_rmse: correct registrations of the default (5-frame, noisy) camera cloud end at
-# 0.37–0.47 mm, whole or cropped; a 40 % crop slid 224 mm along the arm ended at 1.38 mm.
-# min_axis_margin: correct ones kept a score margin >= 0.23 over any pose elsewhere along
-# the arm's axis; the slid one 0.017 (icp-crop sweep, poses 2400–2403; scripts/eval_registration.py).
+# 0.37–0.52 mm, whole or cropped; wrong ones (slid along the arm, flipped) at 1.15–1.38 mm.
+# min_axis_margin: correct ones kept a score margin >= 0.28 over any pose elsewhere along
+# the arm's axis, a 40 % crop slid 216 mm 0.017 (`russ-sim sweep icp-crop --episodes 40`).
 CT_CONFIG = RegistrationConfig(max_tilt_deg=20.0, min_fitness=0.6, max_rmse=0.002, icp_distances=(0.010, 0.005, 0.003),
                                clean_rmse=0.45e-3, max_rmse_ratio=2.5, min_axis_margin=0.1)
 

@@ -10,7 +10,8 @@ Global initialisation for the move: the phantom slides on the table, so the afte
 and the template both stand upright and `align.upright_hypotheses` proposes their
 alignment from the footprint axes (both flips, shifts along the arm: after a large turn
 the camera may see only part of it); the best few are refined by a coarse ICP. If the
-result fails the checks (fitness, rmse), persistent-FPFH RANSAC takes over.
+result fails the checks (overlap, residual, ambiguity along the arm's axis; `align`),
+persistent-FPFH RANSAC takes over.
 Only the template pose found for the before-cloud enters here, not the before-cloud itself.
 """
 
