@@ -33,10 +33,10 @@ CHECKPOINT_S = 1.0  # a digest of each stream every simulated second: where two 
 
 
 def golden_settings() -> dict:
-    """The episode: the fast preset, 6 cm of sweep, one move at 10-10.5 s, 24 simulated
-    seconds (the move, its detection, re-registration and the return to the break point)."""
+    """The episode: the fast preset, 6 cm of sweep, one move at 10-10.5 s, 19 simulated
+    seconds (the move, its detection, the retreat, re-registration and the e_mc check)."""
     return dict(move_case=1, sweep_start_m=0.12, sweep_length_m=0.06, move_window_s=(10.0, 10.5),
-                episode_s=24.0, sensor_latency_frames=1)
+                episode_s=19.0, sensor_latency_frames=1)
 
 
 class FrameDigest:

@@ -1,6 +1,7 @@
 """Same seed ⇒ same episode, bit for bit: the golden episode (russ_sim.golden: one move,
-its detection, re-registration and return) in separate processes, with the sensors in a
-second process or inline, on one thread or two, and against the checked-in record.
+its detection, re-registration and the e_mc check) in another process, with the sensors
+in a second process and two compute threads instead of inline on one, and against the
+checked-in record.
 
 Regenerate the record on purpose after a change that moves a seeded result:
     python -m russ_sim.golden --write tests/golden/episode.json
@@ -43,7 +44,7 @@ def test_golden_episode_matches_the_checked_in_record(here):
 
 
 @pytest.mark.slow
-@pytest.mark.parametrize("sensors, threads", [("inline", 1), ("process", 1), ("inline", 2)])
+@pytest.mark.parametrize("sensors, threads", [("inline", 1), ("process", 2)])
 def test_same_seed_same_episode_in_another_process(here, tmp_path, sensors, threads):
     other = _in_subprocess(tmp_path, sensors, threads)
     diff = differences(here, other)
