@@ -47,7 +47,7 @@ def cmd_run(args: argparse.Namespace) -> int:
         usable_dir(out)
     except OSError as exc:
         raise SystemExit(f"russ-sim run: --out: {exc}") from None
-    from russ_sim.bench.episode import print_summary, run_episode
+    from russ_sim.episode import print_summary, run_episode
 
     # one core each for this process and the sensor process (measured best: 0.89-0.92x vs 0.71x with two)
     threads = args.threads if args.threads is not None else (1 if config.sensor_process else cpu_count())
@@ -64,7 +64,7 @@ def cmd_run(args: argparse.Namespace) -> int:
 
 
 def cmd_press_slide(args: argparse.Namespace) -> int:
-    from russ_sim.bench.contact import press, slide
+    from russ_sim.control.scenarios import press, slide
 
     rng = np.random.default_rng(args.seed)
     # A random start on the arm's upper part, reproducible from the seed.

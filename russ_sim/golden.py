@@ -65,7 +65,7 @@ class FrameDigest:
 def episode_record(seed: int = 0, sensors: str = "inline", threads: int = 1) -> dict:
     """Run the golden episode and return its record: settings, summary without the timing
     fields, the summary's SHA-256, the frame digests and their per-second checkpoints."""
-    from russ_sim.bench.episode import run_episode
+    from russ_sim.episode import run_episode
     from russ_sim.config import load_task
 
     if sensors not in ("inline", "process"):

@@ -15,7 +15,7 @@ import argparse
 import sys
 
 import russ_sim  # noqa: F401  (first: headless GL before mujoco)
-from russ_sim.bench.episode import run_episode
+from russ_sim.episode import run_episode
 from russ_sim.config import load_task
 
 

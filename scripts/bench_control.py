@@ -26,7 +26,9 @@ import mujoco
 import numpy as np
 
 from russ_sim.atomic import write_json
-from russ_sim.bench.contact import approach, skin_point, phantom_pose, probe_down_quat, slide
+from russ_sim.control.scenarios import approach, slide
+from russ_sim.phantom.pose import phantom_pose, skin_point
+from russ_sim.planning.orientation import probe_down_quat
 from russ_sim.control import ControlLoop, Target, impedance_torques, robot_index
 from russ_sim.control.wrench import WrenchEstimatorState, estimate_wrench
 from russ_sim.phantom import ArmPhantom

@@ -141,7 +141,9 @@ def main() -> int:
     cam.close()
 
     # B-mode of the probe pressed on the arm above the artery.
-    from russ_sim.bench.contact import approach, skin_point, phantom_pose, probe_down_quat
+    from russ_sim.control.scenarios import approach
+    from russ_sim.phantom.pose import phantom_pose, skin_point
+    from russ_sim.planning.orientation import probe_down_quat
     from russ_sim.control import ControlLoop
     from russ_sim.phantom import ArmPhantom
     from russ_sim.sensors import UltrasoundProbe

@@ -21,7 +21,7 @@ DELAY_GOAL_S = 0.35
 
 def _episode(args: tuple[int, str, int]) -> dict:
     seed, task, case = args
-    from russ_sim.bench.episode import run_episode
+    from russ_sim.episode import run_episode
     from russ_sim.config import load_task
     from russ_sim.threads import side_by_side
 

@@ -11,7 +11,7 @@ from russ_sim import paths  # first: picks the headless GL backend before mujoco
 
 import cv2
 
-from russ_sim.bench.episode import _segmenters, hand_eye, policy_info
+from russ_sim.episode.runner import _segmenters, hand_eye, policy_info
 from russ_sim.config import load_task
 from russ_sim.envs.scan_env import ScanEnv
 from russ_sim.policy import MotionAwarePolicy, Phase

@@ -14,7 +14,9 @@ import cv2
 import mujoco
 import numpy as np
 
-from russ_sim.bench.contact import approach, skin_point, phantom_pose, probe_down_quat
+from russ_sim.control.scenarios import approach
+from russ_sim.phantom.pose import phantom_pose, skin_point
+from russ_sim.planning.orientation import probe_down_quat
 from russ_sim.control import ControlLoop
 from russ_sim.phantom import ArmPhantom
 from russ_sim.scene import build_model, reset_to_home

@@ -7,7 +7,9 @@ import open3d as o3d
 import pytest
 import trimesh
 
-from russ_sim.bench.contact import approach, skin_point, phantom_pose, probe_down_quat
+from russ_sim.control.scenarios import approach
+from russ_sim.phantom.pose import phantom_pose, skin_point
+from russ_sim.planning.orientation import probe_down_quat
 from russ_sim.control import ControlLoop
 from russ_sim.phantom import ArmPhantom
 from russ_sim.phantom.files import skin_mesh_path

@@ -223,7 +223,9 @@ def test_fast_default_meets_the_accuracy_goal_on_twin_frames(x_arm, dy, tilt, fo
     import warnings
 
     import mujoco
-    from russ_sim.bench.contact import approach, phantom_pose, probe_down_quat, skin_point
+    from russ_sim.control.scenarios import approach
+    from russ_sim.phantom.pose import phantom_pose, skin_point
+    from russ_sim.planning.orientation import probe_down_quat
     from russ_sim.control import ControlLoop
     from russ_sim.phantom import ArmPhantom
     from russ_sim.scene import build_model, reset_to_home

@@ -5,7 +5,7 @@ import mujoco
 import numpy as np
 import pytest
 
-from russ_sim.bench.contact import press, slide
+from russ_sim.control.scenarios import press, slide
 from russ_sim.control import ControlLoop, ImpedanceGains, Target, impedance_torques, robot_index
 from russ_sim.scene import SceneConfig, build_model, reset_to_home
 

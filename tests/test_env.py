@@ -108,7 +108,8 @@ def test_safety_stop_ends_the_episode_and_step_after_it_raises():
     obs, _ = env.reset(seed=0)
     u = env.unwrapped
     # Press the probe onto the arm (down through the skin point under it) with 5 N.
-    from russ_sim.bench.contact import phantom_pose, probe_down_quat, skin_point
+    from russ_sim.phantom.pose import phantom_pose, skin_point
+    from russ_sim.planning.orientation import probe_down_quat
     from russ_sim.phantom import ArmPhantom
 
     R, p = phantom_pose(u.model, u.data)
@@ -157,7 +158,9 @@ def _delayed_run(steps=14, **kw):
     """Observations and the state after each step of an env that holds its pose."""
     from russ_sim.envs.scan_env import ScanEnv
 
-    from russ_sim.bench.contact import approach, phantom_pose, probe_down_quat, skin_point
+    from russ_sim.control.scenarios import approach
+    from russ_sim.phantom.pose import phantom_pose, skin_point
+    from russ_sim.planning.orientation import probe_down_quat
     from russ_sim.phantom import ArmPhantom
 
     env = ScanEnv(task="static_scan", sensor_latency_frames=1, still_every_s=0.0, **kw)

@@ -5,7 +5,7 @@
 import numpy as np
 import pytest
 
-from russ_sim.bench.episode import GROUND_TRUTH_INFO, policy_info, run_episode
+from russ_sim.episode import GROUND_TRUTH_INFO, policy_info, run_episode
 from russ_sim.config import load_task
 from russ_sim.transforms import quat_to_mat
 
@@ -43,7 +43,7 @@ def test_policy_info_hides_every_ground_truth_key():
 @pytest.mark.slow
 @pytest.mark.parametrize("seed, case", [(0, 1), (1, 1), (2, 2), (3, 2), (5, 2)])  # 5: a false stop in contact
 def test_episode_with_a_random_move(seed, case, monkeypatch):
-    import russ_sim.bench.episode as ep
+    import russ_sim.episode.runner as ep
 
     monkeypatch.setattr(ep, "policy_info", lambda info, config: GroundTruthGuard(policy_info(info, config)))
     res = run_episode(seed=seed, config=_config(case), progress=False, record=False)

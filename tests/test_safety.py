@@ -5,7 +5,8 @@ forces at every 1 ms physics step."""
 import numpy as np
 import pytest
 
-from russ_sim.bench.contact import phantom_pose, probe_down_quat, skin_point
+from russ_sim.phantom.pose import phantom_pose, skin_point
+from russ_sim.planning.orientation import probe_down_quat
 from russ_sim.control import ImpedanceGains, Target, probe_contact_wrench
 from russ_sim.control.safety import FLOOR_MARGIN_M, safe_target
 from russ_sim.envs.scan_env import ScanEnv

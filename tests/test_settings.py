@@ -41,7 +41,7 @@ class Reached(Exception):
 def no_work(monkeypatch):
     """Stand-ins for the episode, the sweep and the model build that record their input and
     stop; a bad setting must be refused before any of them is called."""
-    import russ_sim.bench.episode as episode
+    import russ_sim.episode as episode
     import russ_sim.envs.scan_env as scan_env
     import russ_sim.experiments as experiments
 

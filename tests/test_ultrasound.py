@@ -8,7 +8,9 @@ import numpy as np
 import pytest
 from scipy.ndimage import label, median_filter
 
-from russ_sim.bench.contact import approach, skin_point, phantom_pose, probe_down_quat
+from russ_sim.control.scenarios import approach
+from russ_sim.phantom.pose import phantom_pose, skin_point
+from russ_sim.planning.orientation import probe_down_quat
 from russ_sim.control import ControlLoop, Target
 from russ_sim.phantom import ArmPhantom
 from russ_sim.sensors.confidence import confidence_map, correction_angle

@@ -1,1 +1,1 @@
-"""Experiments and timings: contact scenarios now; paper sweeps and reports later."""
+"""Benchmarks: component timings of the pipeline (`russ-sim bench`)."""

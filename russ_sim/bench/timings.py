@@ -24,7 +24,7 @@ def _median_ms(fn, repeats: int) -> float:
 
 
 def component_timings(repeats: int = 10) -> dict:
-    from russ_sim.bench.episode import hand_eye
+    from russ_sim.episode import hand_eye
     from russ_sim.transforms import quat_to_rotvec
     from russ_sim.envs.scan_env import ScanEnv
     from russ_sim.perception import load_arm_segmenter, load_vessel_segmenter
@@ -66,7 +66,9 @@ def component_timings(repeats: int = 10) -> dict:
     out["camera_still_1536x1152_ms"] = _median_ms(lambda: env.still_camera.capture(d, np.random.default_rng(0)), max(3, repeats // 3))
     frame = env.camera.capture(d, np.random.default_rng(0))
     # B-mode with the probe on the arm (placed kinematically above the artery is enough for timing)
-    from russ_sim.bench.contact import approach, phantom_pose, probe_down_quat, skin_point
+    from russ_sim.control.scenarios import approach
+    from russ_sim.phantom.pose import phantom_pose, skin_point
+    from russ_sim.planning.orientation import probe_down_quat
     from russ_sim.phantom import ArmPhantom
 
     R, p = phantom_pose(m, d)
@@ -125,7 +127,7 @@ def episode_real_time_factor(task: str = "motion_aware_scan", sim_s: float = 20.
     sensors: "process" (the main job's default: frames one period late, rendered in a
     second process, one thread per library in each) or "inline" (rendered in this
     process on `threads` cores, default all)."""
-    from russ_sim.bench.episode import run_episode
+    from russ_sim.episode import run_episode
     from russ_sim.config import load_task
     from russ_sim.threads import cpu_count
 

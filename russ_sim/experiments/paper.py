@@ -41,7 +41,7 @@ _RIG = None
 def _rig(seed: int):
     """The registration rig, built once per process; per-episode noise from `seed`."""
     global _RIG
-    from russ_sim.bench.episode import hand_eye
+    from russ_sim.episode import hand_eye
     from russ_sim.experiments.rig import Rig
 
     if _RIG is None:
@@ -136,7 +136,7 @@ def _crop_run(spec: dict, tiny: bool) -> tuple[dict, dict]:
 
 # --- episodes of the env + policy -----------------------------------------------------------
 def _episode(seed: int, task: str, until=None, **overrides) -> tuple[dict, dict]:
-    from russ_sim.bench.episode import run_episode
+    from russ_sim.episode import run_episode
     from russ_sim.config import load_task
 
     cfg = load_task(task, **overrides)

@@ -45,7 +45,7 @@ import mujoco
 import numpy as np
 from gymnasium import spaces
 
-from russ_sim.bench.contact import probe_down_quat
+from russ_sim.planning.orientation import probe_down_quat
 from russ_sim.envs.scan_env import WORKSPACE_HIGH, WORKSPACE_LOW
 from russ_sim.phantom import ArmPhantom
 from russ_sim.transforms import quat_to_mat, quat_to_rotvec

@@ -1,6 +1,6 @@
 """Probe–phantom contact scenarios: press with a desired force, slide along the bumpy skin.
 
-Used by the main job (`russ-sim run`), the tests and the control benchmark, so that the
+Used by `russ-sim press-slide`, the tests and the control benchmark, so that the
 figures they print come from one implementation. Ground truth (MuJoCo contact forces,
 the analytic skin) is read here for the metrics only; the controller sees the
 joint-torque wrench estimate.
@@ -17,23 +17,9 @@ from scipy.interpolate import RegularGridInterpolator
 
 from russ_sim.control import ControlLoop, ImpedanceGains, Target, probe_contact_wrench
 from russ_sim.phantom import ArmPhantom
+from russ_sim.phantom.pose import phantom_pose, skin_point
+from russ_sim.planning.orientation import probe_down_quat
 from russ_sim.scene import SceneConfig, build_model, reset_to_home
-
-def phantom_pose(model: mujoco.MjModel, data: mujoco.MjData) -> tuple[np.ndarray, np.ndarray]:
-    """(R, p) of the phantom frame in the base frame (from MuJoCo: ground truth)."""
-    bid = model.body("phantom").id
-    return data.xmat[bid].reshape(3, 3).copy(), data.xpos[bid].copy()
-
-
-def probe_down_quat(R_phantom: np.ndarray) -> np.ndarray:
-    """Probe pointing down (z_p = −z_b), image plane across the arm: x_p along the arm."""
-    x_p = R_phantom[:, 0]
-    z_p = np.array([0.0, 0.0, -1.0])
-    y_p = np.cross(z_p, x_p)
-    R = np.column_stack([x_p, y_p, z_p])
-    quat = np.empty(4)
-    mujoco.mju_mat2Quat(quat, R.ravel())
-    return quat
 
 
 @dataclass
@@ -108,10 +94,6 @@ def _setup(control_hz: float, gains: ImpedanceGains, scene: SceneConfig):
     data = mujoco.MjData(model)
     reset_to_home(model, data)
     return model, data, ControlLoop(model, data, gains=gains, control_hz=control_hz)
-
-
-def skin_point(phantom: ArmPhantom, R_ph: np.ndarray, p_ph: np.ndarray, x: float, y: float) -> np.ndarray:
-    return R_ph @ np.array([x, y, phantom.top_height(x, y)[0, 0]]) + p_ph
 
 
 def approach(loop: ControlLoop, point: np.ndarray, quat: np.ndarray, force: float, hover: float = 0.02) -> None:
