@@ -20,6 +20,7 @@ from scipy.spatial import cKDTree
 # one fixed seed makes them repeatable without a caller's seed.
 PLANE_SEED = 0
 _CHUNK = 1 << 22  # points × hypotheses scored at once (memory bound, ~32 MB of float64)
+_SCORE_POINTS = 4000
 
 
 def _dot3(points: np.ndarray, vectors: np.ndarray) -> np.ndarray:
@@ -60,10 +61,13 @@ def fit_plane(points: np.ndarray, threshold: float, iterations: int, seed: int =
         raise ValueError("the points span no plane (all samples collinear)")
     normal = normal[ok] / norm[ok, None]
     d = -np.sum(normal * a[ok], axis=1)
+    # Hypotheses are ranked on an even subsample (a count of thousands ranks them as well
+    # as one of all points); the inliers and the refinement use every point.
+    score = pts[:: max(1, len(pts) // _SCORE_POINTS)]
     counts = np.zeros(len(normal), dtype=np.int64)
-    step = max(1, _CHUNK // len(pts))
+    step = max(1, _CHUNK // len(score))
     for k in range(0, len(normal), step):
-        counts[k:k + step] = np.count_nonzero(np.abs(_dot3(pts, normal[k:k + step]) + d[k:k + step]) < threshold, axis=0)
+        counts[k:k + step] = np.count_nonzero(np.abs(_dot3(score, normal[k:k + step]) + d[k:k + step]) < threshold, axis=0)
     best = int(np.argmax(counts))  # the first of equal counts: a fixed choice
     inliers = np.abs(_dot3(pts, normal[best:best + 1])[:, 0] + d[best]) < threshold
     plane = _plane_lsq(pts[inliers])
