@@ -43,6 +43,21 @@ def test_segment_dice_sees_an_axial_shift_that_the_whole_mask_dice_hides():
 
 
 
+def test_a_single_flickering_slice_is_no_move_but_a_shift_changes_two():
+    """The slice score is the second smallest slice C_d: noise in one end slice (the arm net's
+    flicker near the robot) does not fire; a 3 px sideways shift changes every slice, an axial
+    shift both ends."""
+    ref = np.zeros((120, 200), np.float32)
+    ref[50:70, 20:180] = 1.0
+    flicker = ref.copy()
+    flicker[46:50, 20:30] = 1.0  # 40 px grown at one end: that slice alone falls below 0.95
+    assert segment_dice(ref, flicker, 10, 0.5, rank=1) < 0.95
+    assert segment_dice(ref, flicker, 10, 0.5, rank=2) == 1.0
+    assert segment_dice(ref, np.roll(ref, 3, axis=0), 10, 0.5, rank=2) < 0.95
+    assert segment_dice(ref, np.roll(ref, 4, axis=1), 10, 0.5, rank=2) < 0.95
+    assert np.isnan(segment_dice(ref, ref, 10, 0.5, rank=11))  # fewer scored slices than the rank
+
+
 def test_segment_dice_does_not_score_a_sliver_past_an_occluded_stretch():
     """The arm half hidden by the robot, with a few pixels showing past it (as in a case-2
     stop): a flicker of 3 of those pixels is no motion, while a shift of the visible part is."""
@@ -401,5 +416,5 @@ def test_trigger_scores_equal_the_whole_frame_computation():
         ref_v = np.mean([a for a, _ in ref], axis=0, dtype=np.float32) * visible
         cur_v = np.mean([a for a, _ in cur], axis=0, dtype=np.float32) * visible
         assert check.dice == pytest.approx(fuzzy_dice(ref_v, cur_v), abs=1e-12)
-        assert check.dice_min_segment == pytest.approx(segment_dice(ref_v, cur_v, cfg.segments, cfg.min_fill),
-                                                       abs=1e-9)
+        assert check.dice_min_segment == pytest.approx(
+            segment_dice(ref_v, cur_v, cfg.segments, cfg.min_fill, cfg.slices_below), abs=1e-9, nan_ok=True)

@@ -56,6 +56,7 @@ class MotionTriggerConfig:
     robot_margin: float = 0.02  # × image width (10 px at 512)
     consecutive: int = 2
     min_arm_fraction: float = 0.002  # fewer visible arm pixels (× image area) than this: nothing to compare
+    slices_below: int = 2  # this many slices must fall below the threshold (a rigid move changes >= 2)
 
     def __post_init__(self) -> None:
         if self.mode not in MODES:
@@ -66,12 +67,14 @@ class MotionTriggerConfig:
             raise ValueError(f"threshold must be in (0, 1), got {self.threshold}")
         if not (0 <= self.min_fill <= 1 and 0 <= self.robot_margin < 0.5):
             raise ValueError("min_fill must be in [0, 1] and robot_margin in [0, 0.5)")
+        if not (isinstance(self.slices_below, int) and 1 <= self.slices_below <= self.segments):
+            raise ValueError(f"slices_below must be an integer in [1, segments={self.segments}], got {self.slices_below!r}")
 
 
 class MotionCheck(NamedTuple):
     frame: int  # index of the frame just processed
     dice: float  # Eq. 6 on the visible pixels, whole mask (nan until enough frames exist)
-    dice_min_segment: float  # smallest slice C_d (nan in mode "global" or without a reference)
+    dice_min_segment: float  # the slice score: the slices_below-th smallest slice C_d (nan in mode "global", without a reference or with fewer scored slices)
     below: bool  # this frame's score < threshold
     triggered: bool  # `consecutive` frames below in a row: stop the robot
 
@@ -107,9 +110,10 @@ def fuzzy_dice(a: np.ndarray, b: np.ndarray) -> float:
     return 1.0 if total == 0 else 2.0 * float(np.minimum(a, b).sum()) / total
 
 
-def segment_dice(ref: np.ndarray, cur: np.ndarray, segments: int, min_fill: float) -> float:
-    """Smallest (fuzzy) Eq. 6 over slices across the reference mask's principal axis (see
-    module). ref, cur: masks, bool or in [0, 1]; nan if the reference is too small."""
+def segment_dice(ref: np.ndarray, cur: np.ndarray, segments: int, min_fill: float, rank: int = 1) -> float:
+    """The `rank`-th smallest (fuzzy) Eq. 6 over slices across the reference mask's principal
+    axis (see module; rank 1: the smallest). ref, cur: masks, bool or in [0, 1]; nan if the
+    reference is too small or fewer than `rank` slices are scored."""
     ref = np.asarray(ref, dtype=np.float32)
     cur = np.asarray(cur, dtype=np.float32)
     rows, cols = np.nonzero(ref)
@@ -135,7 +139,7 @@ def segment_dice(ref: np.ndarray, cur: np.ndarray, segments: int, min_fill: floa
     filled = n_ref > 0
     scored = filled & (n_ref >= min_fill * np.median(n_ref[filled]))
     d = 2.0 * n_both[scored] / np.maximum(n_ref[scored] + n_cur[scored], 1e-9)
-    return float(d.min()) if d.size else float("nan")
+    return float(np.partition(d, rank - 1)[rank - 1]) if d.size >= rank else float("nan")
 
 
 class MotionTrigger:
@@ -195,7 +199,8 @@ class MotionTrigger:
             below = False
         else:
             d_all = fuzzy_dice(ref_v, cur_v)
-            d_seg = segment_dice(ref_v, cur_v, c.segments, c.min_fill) if c.mode == "segments" else float("nan")
+            d_seg = (segment_dice(ref_v, cur_v, c.segments, c.min_fill, c.slices_below) if c.mode == "segments"
+                     else float("nan"))
             score = min(d_all, d_seg) if np.isfinite(d_seg) else d_all
             below = score < c.threshold
         self._below_run = self._below_run + 1 if below else 0
