@@ -124,7 +124,7 @@ def _overlap_counts(src: np.ndarray, tree: cKDTree, T: np.ndarray, dist: float) 
     step = max(1, (1 << 18) // max(len(src), 1))
     for k in range(0, len(T), step):
         Tk = T[k:k + step]
-        moved = np.stack([_apply(t, src) for t in Tk])
+        moved = np.einsum("kij,nj->kni", Tk[:, :3, :3], src) + Tk[:, None, :3, 3]
         d, _ = tree.query(moved.reshape(-1, 3), distance_upper_bound=dist)
         out[k:k + step] = np.count_nonzero(np.isfinite(d).reshape(len(Tk), -1), axis=1)
     return out
