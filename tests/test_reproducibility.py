@@ -1,7 +1,7 @@
 """Same seed ⇒ same episode, bit for bit: the golden episode (russ_sim.golden: one move,
-its detection, re-registration and the e_mc check) in another process, with the sensors
-in a second process and two compute threads instead of inline on one, and against the
-checked-in record.
+its detection, re-registration and the e_mc check), run in fresh processes — inline on
+one thread, and with the sensors in a second process on two threads — against the record
+checked in from yet another process.
 
 Regenerate the record on purpose after a change that moves a seeded result:
     python -m russ_sim.golden --write tests/golden/episode.json
@@ -14,9 +14,10 @@ from pathlib import Path
 
 import pytest
 
-from russ_sim.golden import differences, episode_record
+from russ_sim.golden import differences
 
 GOLDEN = Path(__file__).parent / "golden" / "episode.json"
+REGENERATE = "python -m russ_sim.golden --write tests/golden/episode.json"
 
 
 def _in_subprocess(tmp_path: Path, sensors: str, threads: int) -> dict:
@@ -27,25 +28,22 @@ def _in_subprocess(tmp_path: Path, sensors: str, threads: int) -> dict:
     return json.loads(out.read_text())
 
 
-@pytest.fixture(scope="module")
-def here() -> dict:
-    return episode_record()
-
-
-@pytest.mark.slow
-def test_golden_episode_matches_the_checked_in_record(here):
-    s = here["summary"]
-    # the episode is the one it claims to be: the move happened, was seen and compensated
+def test_golden_record_is_the_episode_it_claims():
+    rec = json.loads(GOLDEN.read_text())
+    s = rec["summary"]
+    assert rec["seed"] == 0 and rec["task"] == "fast_scan"
+    # the move happened, was seen, and the e_mc check let the robot resume
     assert s["moves_applied"] == 1 and s["moves_detected"] == 1 and s["resumed"] == [True], s["events"]
-    assert s["false_stops"] == 0
-    diff = differences(json.loads(GOLDEN.read_text()), here)
-    assert not diff, "golden episode changed (regenerate on purpose: python -m russ_sim.golden --write " \
-                     f"tests/golden/episode.json):\n" + "\n".join(diff[:30])
+    assert s["false_stops"] == 0 and s["detection_delay_s"][0] <= 0.35
+    assert abs(s["e_mc_mm"][0] - s["e_mc_true_mm"][0]) < 1.0
+    assert rec["steps"] == round(rec["settings"]["episode_s"] * 100) - 1  # every 10 ms step after reset
+    assert [c["t"] for c in rec["frame_checkpoints"]] == [float(k) for k in range(1, 20)]
 
 
 @pytest.mark.slow
 @pytest.mark.parametrize("sensors, threads", [("inline", 1), ("process", 2)])
-def test_same_seed_same_episode_in_another_process(here, tmp_path, sensors, threads):
+def test_same_seed_same_episode_in_a_fresh_process(tmp_path, sensors, threads):
     other = _in_subprocess(tmp_path, sensors, threads)
-    diff = differences(here, other)
-    assert not diff, f"{sensors} sensors, {threads} thread(s) in another process:\n" + "\n".join(diff[:30])
+    diff = differences(json.loads(GOLDEN.read_text()), other)
+    assert not diff, (f"{sensors} sensors, {threads} thread(s): the episode differs from the golden record "
+                      f"(if on purpose: {REGENERATE}):\n" + "\n".join(diff[:30]))
