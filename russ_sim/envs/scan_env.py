@@ -10,6 +10,13 @@ exposure, rendered meanwhile in a second process with `sensor_process=True`.
 
 Observations are what the real system measures (images, probe pose from forward
 kinematics, wrench from joint torques, joint states). Ground truth goes to `info` only.
+
+Safety (russ_sim/control/safety.py): every target is lifted out of the floor zone (the
+board's top + 10 mm) before the controller sees it, and a protective stop checks the probe's
+contact force after every 1 ms physics step against `safety_force_n`; once it trips, a
+braking law drives the robot and the step ends the episode (terminated). `info` reports
+`safety_stop`, `protective_stop`, `peak_contact_force` (N, the step's largest normal force)
+and `target_clipped`.
 """
 
 from __future__ import annotations
