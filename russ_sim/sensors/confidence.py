@@ -1,12 +1,13 @@
 """Ultrasound confidence maps by random walks (Karamalis et al., MedIA 16(6), 2012).
 
-Formulation of the public reference code (FACTS.md §3, confMap.m and friends):
+Formulation of the authors' public reference code (confMap.m and its helpers):
   1. image normalised to [0, 1], then multiplied by the attenuation weight
      W = 1 − exp(−α·d), d the depth normalised to [0, 1];
   2. 8-neighbour lattice; edge value s = |A_i − A_j| normalised to [0, 1];
   3. γ added to every NON-vertical edge (horizontal and diagonal alike), then s
-     normalised to [0, 1] again — as the MATLAB code does (one public port adds γ to the
-     vertical edges instead; not this one);
+     normalised to [0, 1] again — as the MATLAB code does, and as MONAI's
+     UltrasoundConfidenceMap (monai >= 1.4) does: its default map equals method="exact" to
+     3e-8 on twin frames (scripts/compare_confidence.py);
   4. weights w = exp(−β s) + 1e-5, Laplacian L = D − W;
   5. Dirichlet seeds: the whole top row = 1 (the transducer), the whole bottom row = 0;
      the map is the random-walk probability x of the unseeded pixels, L_U x = −Bᵀ m.
@@ -31,8 +32,8 @@ Two solvers of the SAME linear system:
     rendered in the same ranges with the current code: tol 1e-5 mean 0.0045 / max 0.048
     (4 iterations on 71, 5 on 11; one frame tilted 0.24 rad holds the max down to tol
     9e-6), 8e-6 max 0.033 (5 on 38), 1.3e-5 max 0.059.
-    Solving a downsampled image instead is not a valid shortcut (mean error 0.17–0.24,
-    FACTS.md §9): the full-resolution system is solved.
+    Solving a downsampled image instead is not a valid shortcut (mean error 0.17–0.24
+    against the full-resolution map): the full-resolution system is solved.
 """
 
 from __future__ import annotations
