@@ -81,6 +81,17 @@ def test_readme_is_short_and_starts_with_a_running_env():
     assert "bash scripts/run.sh" in first_screen and "bash scripts/test.sh" in first_screen
 
 
+def test_readme_quick_start_runs_an_env_step():
+    """The README's first Python block, as a newcomer pastes it."""
+    text = (ROOT / "README.md").read_text(encoding="utf-8")
+    block = re.findall(r"```python\n(.*?)```", text, flags=re.S)[0]
+    assert "gym.make(" in block and "env.step(" in block
+    scope: dict = {}
+    exec(compile(block, "README.md", "exec"), scope)
+    assert scope["obs"]["bmode"].shape == (550, 375) and scope["obs"]["time"][0] > 0
+    assert {"phantom_pose", "contact_force", "protective_stop"} <= set(scope["info"])
+
+
 def test_no_development_history_in_docs_and_code():
     hits = []
     for top in ("README.md", "docs", "russ_sim", "scripts"):

@@ -4,9 +4,9 @@ Why hand-written: the system changes every frame (the weights are the image), is
 anisotropic (γ makes every non-vertical edge ~100× weaker than a vertical one) and its
 coefficients jump by 10⁵ at speckle and shadow edges. General algebraic multigrid converges
 on it as a CG preconditioner but slowly: `python scripts/compare_confidence.py` on three twin
-frames, to the fast path's residual 1e-5, pyamg 5.4 smoothed aggregation 1.5–2.9 s setup and
-48–81 iterations, 80–135x the fast path's time; Ruge–Stüben 145–162 iterations, twice that
-again. The structured-grid scheme below (Dendy's black-box idea, coarsened in x only) is
+frames, to the fast path's residual 1e-5, pyamg 5.4 smoothed aggregation 1.0–4.9 s setup and
+48–81 iterations, 70–150x the fast path's time in the same minutes; Ruge–Stüben 145–162
+iterations, about twice that again. The structured-grid scheme below (Dendy's black-box idea, coarsened in x only) is
 O(N) in setup and cycle.
 
   * smoother: block Gauss–Seidel over two-column strips (0,1), (2,3), …, each strip's
