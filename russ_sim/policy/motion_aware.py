@@ -48,6 +48,7 @@ FALSE_ALARM_M, FALSE_ALARM_DEG = 0.002, 1.0
 # then the sweep ends with the failure named (never a resume on a doubtful transform).
 MAX_RECAPTURES = 2
 RECAPTURE_FAILURES = ("residual", "overlap", "ambiguous-axis", "no-hypothesis")
+SLICE_THRESHOLD = 0.98  # the Dice monitor's slice score stops the robot below this (see trigger_config)
 RESUME_BLEND_M = 0.005  # after a move, the scan blends from the break pose into the plan over this path length
 
 
@@ -112,14 +113,16 @@ def trigger_config(config: TaskConfig, control_dt: float):
     from russ_sim.perception import MotionTriggerConfig
 
     fps = 1.0 / (config.camera_every * control_dt)
-    # A stop needs ~0.1 s of low scores (≥ 2 frames) and the robot's mask grown by 3 % of
-    # the width: the probe sliding over the arm flickers single slices (measured in the
-    # main job after large rotations: false stops with 2 frames and 2 %).
-    # The trigger's 3-frame average is tuned at 30 fps (0.1 s); keep it at ~0.1 s.
+    # The robot's mask grown by 3 % of the width; the 3-frame average is tuned at 30 fps
+    # (0.1 s), kept at ~0.1 s. A stop needs 2 frames in a row below the threshold: Eq. 6 on
+    # the whole mask below T_dice (the paper's 0.95), or the second-lowest slice below
+    # SLICE_THRESHOLD. With two slices required the arm net's flicker near the moving robot
+    # no longer reaches the slice score (its static floor: 0.994-0.996, in
+    # `russ-sim eval-trigger`'s static scene and after the resume of the main job's seed 3),
+    # so the slice threshold sits above T_dice and a slow smooth move is seen earlier.
     return MotionTriggerConfig(
-        lag_frames=config.dice_lag_frames, threshold=config.dice_threshold,
-        consecutive=max(2, round(0.1 * fps)), robot_margin=0.03,
-        average_frames=max(1, round(0.1 * fps)))
+        lag_frames=config.dice_lag_frames, threshold=config.dice_threshold, slice_threshold=SLICE_THRESHOLD,
+        consecutive=2, robot_margin=0.03, average_frames=max(1, round(0.1 * fps)))
 
 
 class MotionAwarePolicy:
@@ -178,7 +181,7 @@ class MotionAwarePolicy:
         self.e_mc_list: list[float] = []
         self.resumed: list[bool] = []
         self.corrections = 0
-        self.dice_log: list[tuple[float, float]] = []
+        self.dice_log: list[tuple[float, float, float]] = []  # (time, whole-mask C_d, slice score) while scanning
         self.sweep_complete = False
         self._segment: Segment | None = None
         self._target = None  # (p, R, force)
@@ -516,7 +519,7 @@ class MotionAwarePolicy:
             arm, robot = self._arm_masks(obs, info)
             trigger = self._trigger_global if self._whole_mask_only else self.trigger
             check = trigger.update_masks(np.asarray(arm, bool), robot)
-            self.dice_log.append((t, check.dice))
+            self.dice_log.append((t, check.dice, check.dice_min_segment))
             if check.triggered:
                 # The arm began to move up to (lag + consecutive) camera frames earlier: the
                 # frames since then image a moving phantom. Drop them; the break point is
