@@ -57,7 +57,6 @@ class MotionTriggerConfig:
     consecutive: int = 2
     min_arm_fraction: float = 0.002  # fewer visible arm pixels (× image area) than this: nothing to compare
     slices_below: int = 2  # this many slices must fall below the threshold (a rigid move changes >= 2)
-    slice_threshold: float | None = None  # threshold of the slice score (None: `threshold`)
 
     def __post_init__(self) -> None:
         if self.mode not in MODES:
@@ -68,8 +67,6 @@ class MotionTriggerConfig:
             raise ValueError(f"threshold must be in (0, 1), got {self.threshold}")
         if not (0 <= self.min_fill <= 1 and 0 <= self.robot_margin < 0.5):
             raise ValueError("min_fill must be in [0, 1] and robot_margin in [0, 0.5)")
-        if self.slice_threshold is not None and not (0 < self.slice_threshold < 1):
-            raise ValueError(f"slice_threshold must be in (0, 1) or None, got {self.slice_threshold!r}")
         if not (isinstance(self.slices_below, int) and 1 <= self.slices_below <= self.segments):
             raise ValueError(f"slices_below must be an integer in [1, segments={self.segments}], got {self.slices_below!r}")
 
@@ -204,7 +201,7 @@ class MotionTrigger:
             d_all = fuzzy_dice(ref_v, cur_v)
             d_seg = (segment_dice(ref_v, cur_v, c.segments, c.min_fill, c.slices_below) if c.mode == "segments"
                      else float("nan"))
-            t_seg = c.threshold if c.slice_threshold is None else c.slice_threshold
-            below = d_all < c.threshold or (np.isfinite(d_seg) and d_seg < t_seg)
+            score = min(d_all, d_seg) if np.isfinite(d_seg) else d_all
+            below = score < c.threshold
         self._below_run = self._below_run + 1 if below else 0
         return MotionCheck(self._frame, d_all, d_seg, below, self._below_run >= c.consecutive)

@@ -48,7 +48,6 @@ FALSE_ALARM_M, FALSE_ALARM_DEG = 0.002, 1.0
 # then the sweep ends with the failure named (never a resume on a doubtful transform).
 MAX_RECAPTURES = 2
 RECAPTURE_FAILURES = ("residual", "overlap", "ambiguous-axis", "no-hypothesis")
-SLICE_THRESHOLD = 0.98  # the Dice monitor's slice score stops the robot below this (see trigger_config)
 RESUME_BLEND_M = 0.005  # after a move, the scan blends from the break pose into the plan over this path length
 
 
@@ -113,16 +112,17 @@ def trigger_config(config: TaskConfig, control_dt: float):
     from russ_sim.perception import MotionTriggerConfig
 
     fps = 1.0 / (config.camera_every * control_dt)
-    # The robot's mask grown by 3 % of the width; the 3-frame average is tuned at 30 fps
-    # (0.1 s), kept at ~0.1 s. A stop needs 2 frames in a row below the threshold: Eq. 6 on
-    # the whole mask below T_dice (the paper's 0.95), or the second-lowest slice below
-    # SLICE_THRESHOLD. With two slices required the arm net's flicker near the moving robot
-    # no longer reaches the slice score (its static floor: 0.994-0.996, in
-    # `russ-sim eval-trigger`'s static scene and after the resume of the main job's seed 3),
-    # so the slice threshold sits above T_dice and a slow smooth move is seen earlier.
+    # A stop needs ~0.1 s of low scores (≥ 2 frames) and the robot's mask grown by 3 % of
+    # the width: the probe sliding over the arm flickers single slices (measured in the
+    # main job after large rotations: false stops with 2 frames and 2 %; the slice score
+    # is the second-lowest slice for the same reason, MotionTriggerConfig.slices_below).
+    # A slice threshold above T_dice (0.98, 2 frames) caught slow moves 0.1 s sooner but
+    # stopped the robot falsely on the main job's seed 0 (lowest still slice score 0.973).
+    # The trigger's 3-frame average is tuned at 30 fps (0.1 s); keep it at ~0.1 s.
     return MotionTriggerConfig(
-        lag_frames=config.dice_lag_frames, threshold=config.dice_threshold, slice_threshold=SLICE_THRESHOLD,
-        consecutive=2, robot_margin=0.03, average_frames=max(1, round(0.1 * fps)))
+        lag_frames=config.dice_lag_frames, threshold=config.dice_threshold,
+        consecutive=max(2, round(0.1 * fps)), robot_margin=0.03,
+        average_frames=max(1, round(0.1 * fps)))
 
 
 class MotionAwarePolicy:
