@@ -138,3 +138,19 @@ def test_env_floor_is_the_board_top_plus_the_margin():
     board_top = env.model.geom("board").size[2] * 2  # the board lies on the table (z = 0)
     assert env.floor_z == pytest.approx(board_top + FLOOR_MARGIN_M)
     env.close()
+
+
+def test_delta_actions_add_to_the_command_not_to_the_made_safe_target():
+    # Out of contact the force the controller gets is capped, but the command keeps what the
+    # increments add up to: once the probe touches, the full commanded force applies.
+    env = _env(action_mode="delta")
+    a = np.zeros(7)
+    a[6] = 1.0  # +delta_force_n per step
+    for _ in range(30):
+        *_, info = env.step(a)
+    g = env.loop.gains
+    assert env._last_target.force == pytest.approx(min(30 * env.config.delta_force_n, env.config.max_force_n))
+    assert info["target_clipped"]
+    capped = safe_target(env._last_target, env.floor_z, g, in_contact=False).target.force
+    assert capped == pytest.approx(g.k_axial * g.max_position_error - g.force_integral_max)
+    env.close()

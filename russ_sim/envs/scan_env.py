@@ -210,8 +210,9 @@ class ScanEnv(gym.Env):
             raise RuntimeError("step() called before reset() or after the episode ended; call reset() first")
         gains = self.loop.gains
         touching = self.loop.last is not None and self.loop.last.wrench.contact_force > gains.contact_threshold
-        safe = safe_target(self._target_from_action(action), self.floor_z, gains, touching)
-        self._last_target = safe.target
+        # the command stays the caller's (delta actions add to it); the controller gets it made safe
+        self._last_target = self._target_from_action(action)
+        safe = safe_target(self._last_target, self.floor_z, gains, touching)
         step = self.loop.step(safe.target, 1)
         self._steps += 1
         self._sense()
