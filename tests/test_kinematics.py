@@ -7,7 +7,7 @@ import pytest
 from russ_sim.control._kernels import rotation_error
 from russ_sim.scene import SceneConfig, build_model
 
-# Modified (Craig) DH of the LBR iiwa 14 R820 (FACTS.md §1, KST toolbox).
+# Modified (Craig) DH of the LBR iiwa 14 R820 (KST toolbox; MuJoCo Menagerie kuka_iiwa_14).
 DH_ALPHA = [0.0, -np.pi / 2, np.pi / 2, np.pi / 2, -np.pi / 2, -np.pi / 2, np.pi / 2]
 DH_D = [0.36, 0.0, 0.42, 0.0, 0.40, 0.0, 0.126]
 

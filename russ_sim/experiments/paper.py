@@ -24,7 +24,7 @@ SEED_BASE = 2000
 class Experiment:
     name: str
     summary: str
-    paper: str  # the paper's setting and result (PAPER.md)
+    paper: str  # the paper's setting and result (docs/paper.md)
     default_episodes: int
     episodes: Callable[[int, bool], list[dict]]  # (n, tiny) → specs {"key", "seed", "params"}
     run: Callable[[dict, bool], tuple[dict, dict]]  # (spec, tiny) → (result, resolved settings)

@@ -26,7 +26,7 @@ MARKER_ID = 7
 MARKER_DICT = "DICT_6X6_250"
 MARKER_SIZE = 0.04  # m, black square side (outer border of the code)
 MARKER_POS = (0.19, 0.082)  # (x, y) on the board, phantom frame
-# Soft-tissue surface compliance: a slide joint behind a stiff contact (FACTS.md §7).
+# Soft-tissue surface compliance: a slide joint behind a stiff contact (solref alone gives only mass-normalised stiffness; assets/arm_phantom/README.md).
 TISSUE_STIFFNESS = 1500.0  # N/m = 1.5 N/mm → ~3.3 mm indentation at 5 N
 TISSUE_DAMPING = 20.0  # N·s/m
 SURFACE_MASS = 0.05  # kg, moving mass of the compliant surface (gravity-compensated)

@@ -12,7 +12,7 @@ from __future__ import annotations
 
 import numpy as np
 
-# LBR iiwa 14 R820, modified DH (FACTS.md §1): shoulder height d1, upper arm d3,
+# LBR iiwa 14 R820, modified DH (docs/twin.md; MuJoCo Menagerie kuka_iiwa_14 and Drake): shoulder height d1, upper arm d3,
 # forearm d5, wrist-to-flange d7; probe holder T^f_p along the flange z
 # (assets/iiwa14/probe_holder.xml); joint 4 range (assets/iiwa14/iiwa14.xml).
 SHOULDER = np.array([0.0, 0.0, 0.36])

@@ -1,7 +1,7 @@
 """Registration: point clouds from masks, CT→camera and before→after alignment, ArUco e_mc, hand–eye.
 
 `register_clouds(source, target, *, global_init=True)` is the contract function
-(DESIGN.md): persistent multiscale FPFH + RANSAC, then ICP.
+(docs/registration.md): persistent multiscale FPFH + RANSAC, then ICP.
 """
 
 from russ_sim.registration.align import (

@@ -2,7 +2,7 @@
 
 Sec. III-A of the paper: the same descriptor (FPFH) at 0.5, 1.0 and 1.5 × a base radius;
 points whose descriptor is far from the mean descriptor at every scale are "persistent"
-(Rusu 2008, the rule of PCL's MultiscaleFeaturePersistence, FACTS.md §5); only those are
+(Rusu 2008, the rule of PCL's MultiscaleFeaturePersistence); only those are
 matched, pairs are checked for geometric consistency (edge lengths), RANSAC proposes
 transforms and ICP refines them. Open3D does the point-cloud work (normals, FPFH, ICP);
 the persistence rule is written here because Open3D has none, and the RANSAC
@@ -52,7 +52,7 @@ class RegistrationConfig:
     max_tilt_deg: if set, reject hypotheses whose rotation moves +z more than this.
     upright_search: with max_tilt_deg set, also propose the upright hypotheses of
         `upright_hypotheses` (footprint axes, both flips, shifts of `upright_step` along
-        the axis) — the prior that the arm lies on the table (FACTS.md §9).
+        the axis) — the prior that the arm lies on the table.
     ransac_hypotheses may be 0 (upright hypotheses only).
     min_fitness / max_rmse: a result below fitness or above rmse is a failure.
     clean_rmse / max_rmse_ratio: if clean_rmse is set (the residual a correct registration

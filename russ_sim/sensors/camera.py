@@ -1,10 +1,10 @@
 """Azure Kinect-like RGB-D camera on the scene camera `kinect`.
 
-Colour: the Kinect's 4:3 colour mode (2048×1536, 90°×74.3°, FACTS.md §2), rendered at a
+Colour: the Kinect's 4:3 colour mode (2048×1536, 90°×74.3°; Azure Kinect DK hardware specification), rendered at a
 smaller size by default (512×384) with the same field of view, so intrinsics scale.
 Depth is registered to colour (one pinhole K for both), in metres, 0 = invalid:
   * random error σ(z) = σ₁·(z / 1 m)² — AMCW time of flight loses signal with distance;
-    σ₁ = 1.5 mm by default (ours; the spec bounds the random error by 17 mm, FACTS.md §2);
+    σ₁ = 1.5 mm by default (ours; the Azure Kinect DK specification bounds the random error by 17 mm);
   * 1 mm quantisation (the device reports depth in millimetres);
   * invalid outside the depth camera's field of view (NFOV 75°×65°, its axis tilted 6°
     down from the colour camera's; the hexagonal illumination mask is approximated by

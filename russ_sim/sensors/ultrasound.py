@@ -22,7 +22,8 @@ Per scanline (image column):
     below (three box filters per axis: a Gaussian to a few per cent), on complex
     scatterers; envelope detection (Rayleigh speckle), time-
     gain compensation for 0.5 dB/cm/MHz soft tissue, log compression over `dynamic_range`.
-Tissue numbers: FACTS.md §4 (speed, impedance, attenuation); echogenicities are ours.
+Tissue numbers (speed, impedance, attenuation): Sensors 23:5942, 2023, Table A2, and Diagnostics
+13:855, 2023, Table 4; echogenicities are ours.
 """
 
 from __future__ import annotations
