@@ -26,6 +26,9 @@ from russ_sim.paths import ENVS_DIR
 
 ACTION_MODES = ("absolute", "delta")
 MASK_BACKENDS = ("learned", "threshold", "oracle")
+# Dice trigger (Eq. 6): "segments" = per slice along the arm with averaged masks (ours),
+# "global" = the paper's rule, one Dice of the whole mask of single frames
+TRIGGER_MODES = ("segments", "global")
 MOVE_CASES = (1, 2)  # paper Sec. IV: 1 = robot leaves the camera view, 2 = robot stays in contact
 REWARD_TERMS = ("visibility", "progress", "force", "safety")
 # The highest force applied in robotic ultrasound exams found by the systematic review
@@ -103,6 +106,7 @@ class TaskConfig:
     max_roll_deg: float = 15.0  # the accumulated in-plane correction of any pose stays within this
     dice_threshold: float = 0.95  # T_dice, Eq. 6
     dice_lag_frames: int = 6  # j in Eq. 6 (camera frames; 0.18 s at 33 fps)
+    trigger_mode: str = "segments"  # Eq. 6 per slice of the arm ("segments") or on the whole mask ("global", the paper)
     registration_frames: int = 5  # depth frames of the still scene averaged into P_c (registration.average_depth)
     resume_threshold_m: float = 0.01  # e_mc < 1 cm → resume (Eq. 7)
     resume_without_marker: bool = True  # marker hidden: resume if the registration is good (ours)
@@ -311,6 +315,7 @@ RULES: dict[str, Rule] = {
     "max_roll_deg": number(0, 90, lo_open=True, unit="deg"),
     "dice_threshold": number(0, 1, lo_open=True, hi_open=True),
     "dice_lag_frames": number(1, unit="camera frames"),
+    "trigger_mode": one_of(TRIGGER_MODES, "segments: Eq. 6 per slice, masks averaged; global: the paper's whole-mask Eq. 6"),
     "registration_frames": number(1, unit="depth frames"),
     "resume_threshold_m": number(0, lo_open=True, unit="m"),
     "resume_without_marker": flag(),

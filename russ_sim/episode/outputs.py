@@ -101,6 +101,7 @@ def print_summary(s: dict) -> None:
         ("resumed at the break point", ", ".join(str(r) for r in s["resumed"]) or "—"),
         ("sweep complete", str(s["sweep_complete"]) + (f" ({s['failure']})" if s.get("failure") else "")),
         ("coverage of the planned artery", f"{100 * s['coverage']:.1f} %"),
+        ("vessel fully in view (fraction of scan time)", f"{s['vessel_in_view_fraction']:.3f}"),
         ("vessel centerline error", mm(s["centerline_error_mm"])),
         ("stitch gap none / registration / fine", f"{mm(g['none'])} / {mm(g['registration'])} / {mm(g['fine'])}"),
         ("confidence corrections", str(s["confidence_corrections"])),

@@ -116,10 +116,12 @@ def trigger_config(config: TaskConfig, control_dt: float):
     # the width: the probe sliding over the arm flickers single slices (measured in the
     # main job after large rotations: false stops with 2 frames and 2 %).
     # The trigger's 3-frame average is tuned at 30 fps (0.1 s); keep it at ~0.1 s.
+    # trigger_mode "global": the paper's plain rule, Eq. 6 on the whole mask of single frames
+    plain = config.trigger_mode == "global"
     return MotionTriggerConfig(
-        lag_frames=config.dice_lag_frames, threshold=config.dice_threshold,
+        lag_frames=config.dice_lag_frames, threshold=config.dice_threshold, mode=config.trigger_mode,
         consecutive=max(2, round(0.1 * fps)), robot_margin=0.03,
-        average_frames=max(1, round(0.1 * fps)))
+        average_frames=1 if plain else max(1, round(0.1 * fps)))
 
 
 class MotionAwarePolicy:
