@@ -3,6 +3,7 @@
     russ-sim run [--seed S] [--out DIR] [--task T] [--case 1|2]   main job: one motion-aware episode
     russ-sim press-slide [--seed S]       twin-core check: press and slide the probe on the phantom
     russ-sim sweep EXPERIMENT --episodes N --workers W --out DIR [--ray ADDRESS]   a paper experiment
+        [--set KEY=VALUE ...] [--grid KEY=V1,V2 ...]   settings of every episode; ablation arms, same seeds
     russ-sim bench --out FILE.json        component timings (ms, median) with machine and settings
     russ-sim train-seg --variant arm|forearm [--out FILE]   train the arm UNet-VGG16 on renders
     russ-sim train-bmode [--out FILE]     train the B-mode vessel U-Net on rendered sweeps
@@ -276,16 +277,36 @@ def cmd_bench(args: argparse.Namespace) -> int:
 
 def cmd_sweep(args: argparse.Namespace) -> int:
     """One of the paper's experiments over many episodes, resumable, with a report."""
+    from russ_sim.config import RULES, TaskConfig
     from russ_sim.experiments import EXPERIMENTS, run_sweep
+    from russ_sim.experiments.ablation import label_value, make_arms, parse_grid, parse_set
+    from russ_sim.experiments.paper import ABLATION_SWITCHES, _own_settings
 
     if args.list:
+        print("experiments:")
         for name, e in EXPERIMENTS.items():
-            print(f"  {name:<16} {e.summary} (default {e.default_episodes} episodes)")
+            takes = ("any TaskConfig field" + (f" but {', '.join(e.fixed)}" if e.fixed else "") if e.task is not None
+                     else ", ".join(e.own) or "none")
+            print(f"  {name:<16} {e.summary} (default {e.default_episodes} episodes; --set/--grid: {takes})")
+        default = TaskConfig()
+        print("ablation switches (TaskConfig fields for --set/--grid on confidence, motion, stitching):")
+        for key, what in ABLATION_SWITCHES.items():
+            print(f"  {key:<24} {what}; default {label_value(getattr(default, key))}, {RULES[key].valid(default)}")
+        print("own settings of the other experiments:")
+        for key, (_, rule, what) in _own_settings().items():
+            print(f"  {key:<24} {what}; {rule.valid(default)}")
+        print("example: russ-sim sweep stitching --grid fine_adjustment=true,false --episodes 10")
         return 0
     if args.experiment is None:
         raise SystemExit(f"russ-sim sweep: name an experiment: {', '.join(EXPERIMENTS)}")
     out = Path(args.out) if args.out else Path("runs") / f"sweep_{args.experiment}"
+    settings = grid = None
     if args.experiment in EXPERIMENTS:  # an unknown name is run_sweep's error, with the valid ones
+        try:  # parsed before anything is written; run_sweep validates the arms
+            settings, grid = parse_set(args.experiment, args.set), parse_grid(args.experiment, args.grid)
+            make_arms(args.experiment, settings, grid, args.tiny)
+        except ValueError as exc:
+            raise SystemExit(f"russ-sim sweep: {exc}") from None
         try:
             usable_dir(out)
         except OSError as exc:
@@ -297,10 +318,12 @@ def cmd_sweep(args: argparse.Namespace) -> int:
         print(f"  {row['key']:<16} {state}  ({row['wall_s']:.1f} s)", flush=True)
 
     try:
-        r = run_sweep(args.experiment, out, args.episodes, args.workers, args.ray, args.tiny, on_row=progress)
+        r = run_sweep(args.experiment, out, args.episodes, args.workers, args.ray, args.tiny, on_row=progress,
+                      settings=settings, grid=grid)
     except ValueError as exc:
         raise SystemExit(f"russ-sim sweep: {exc}") from None
-    print(f"russ-sim sweep {args.experiment}: ran {r['ran']}, skipped {r['skipped']} finished, failed {r['failed']} "
+    arms = f" over {r['arms']} arms" if r["arms"] > 1 else ""
+    print(f"russ-sim sweep {args.experiment}{arms}: ran {r['ran']}, skipped {r['skipped']} finished, failed {r['failed']} "
           f"in {time.perf_counter() - t0:.0f} s -> {r['report']}")
     return 1 if r["failed"] else 0
 
@@ -333,7 +356,12 @@ def main(argv: list[str] | None = None) -> int:
     sw.add_argument("--out", default=None, help="results folder (default runs/sweep_<experiment>); re-run to resume")
     sw.add_argument("--ray", metavar="ADDRESS", default=None, help="run on a Ray cluster at ADDRESS ('local': start one here)")
     sw.add_argument("--tiny", action="store_true", help="test-size settings (shorter sweeps, fewer images)")
-    sw.add_argument("--list", action="store_true", help="list the experiments")
+    sw.add_argument("--set", action="append", metavar="KEY=VALUE",
+                    help="a setting of every episode: a TaskConfig field, or the experiment's own (repeatable; see --list)")
+    sw.add_argument("--grid", action="append", metavar="KEY=V1,V2",
+                    help="ablation arms: one per value (repeatable: the cartesian product), every arm on the same seeds; "
+                         "the report compares the arms paired by seed")
+    sw.add_argument("--list", action="store_true", help="list the experiments and the ablation switches")
     sw.set_defaults(func=cmd_sweep)
     bn = sub.add_parser("bench", help="component timings (ms, median) with the machine and settings, as JSON")
     bn.add_argument("--out", required=True, help="JSON file to write")

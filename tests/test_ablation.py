@@ -35,3 +35,150 @@ def test_trigger_mode_global_is_the_papers_whole_mask_rule():
     assert any(c.triggered for c in s)
     with pytest.raises(ConfigError, match=r"trigger_mode='paper' is not valid: must be one of \('segments', 'global'\)"):
         TaskConfig(trigger_mode="paper")
+
+
+# --- --set / --grid: parsing and validation ---------------------------------------------------
+from russ_sim.config import FIELD_NAMES, RULES  # noqa: E402
+from russ_sim.experiments import read_results, run_sweep  # noqa: E402
+from russ_sim.experiments.ablation import make_arms, parse_grid, parse_set, split_values  # noqa: E402
+from russ_sim.experiments.paper import ABLATION_SWITCHES  # noqa: E402
+from russ_sim.experiments.report import paired  # noqa: E402
+from russ_sim.experiments.sweep import MANIFEST, RESULTS, _check_manifest  # noqa: E402
+
+
+def test_grid_values_are_parsed_by_the_settings_layer():
+    assert split_values("[9, 14],[10, 15]") == ["[9, 14]", "[10, 15]"]
+    assert split_values("'a,b',c") == ["'a,b'", "c"]
+    grid = parse_grid("motion", ["move_window_s=[9, 14],[10, 15]", "mask_backend=learned,threshold",
+                                 "dice_threshold=9e-1,0.95", "oracle_transform=true,false"])
+    assert grid == {"move_window_s": [[9, 14], [10, 15]], "mask_backend": ["learned", "threshold"],
+                    "dice_threshold": [0.9, 0.95], "oracle_transform": [True, False]}
+    settings, g, arms = make_arms("motion", parse_set("motion", ["registration_frames=3"]), grid, tiny=True)
+    assert settings == {"registration_frames": 3}
+    assert len(arms) == 2 * 2 * 2 * 2 and len({a["label"] for a in arms}) == 16
+    first = arms[0]
+    assert first["label"] == "move_window_s=[9.0,14.0],mask_backend=learned,dice_threshold=0.9,oracle_transform=true"
+    assert first["settings"] == {"registration_frames": 3, **first["arm"]}
+    assert make_arms("segmentation", {"images": 3}, None, tiny=True)[2] == [
+        {"label": "", "arm": {}, "settings": {"images": 3}}]
+
+
+@pytest.mark.parametrize("experiment, sets, grid, match", [
+    ("motion", ["dice_threshold=1.2"], [], r"^dice_threshold=1.2 is not valid: must be in \(0, 1\)"),
+    ("motion", [], ["mask_backend=learned,unet"], r"^mask_backend='unet' is not valid: must be one of \('learned', 'threshold', 'oracle'\)"),
+    ("stitching", [], ["fine_adjustment=true,maybe"], r"^fine_adjustment='maybe' is not valid: must be true or false"),
+    ("stitching", [], ["fine_adjustment=true,true"], r"--grid fine_adjustment: value true given twice"),
+    ("stitching", [], ["dice_threshold=0.9,"], r"--grid dice_threshold=.*an empty value"),
+    ("motion", ["scan_force_n=30"], [], r"^scan_force_n=30.0 is not valid: must be in \[0, max_force_n=20\] N"),
+    ("motion", [], ["move_case=1,2"], r"^move_case is set per episode by the motion experiment"),
+    ("confidence", ["confidence_correction=false"], [], r"^confidence_correction is set per episode"),
+    ("motion", ["no_such_key=1"], [], r"^motion has no setting 'no_such_key' \(TaskConfig fields; valid: moves, "),
+    ("icp-crop", ["dice_threshold=0.9"], [], r"^icp-crop has no setting 'dice_threshold' .*valid: registration_frames\)"),
+    ("segmentation", ["images=0"], [], r"^images=0 is not valid: must be >= 1"),
+    ("motion", ["dice_threshold=0.9"], ["dice_threshold=0.9,0.95"], r"dice_threshold is in both --set and --grid"),
+    ("motion", ["dice_threshold"], [], r"--set takes KEY=VALUE, got 'dice_threshold'"),
+])
+def test_bad_settings_fail_before_any_episode(tmp_path, experiment, sets, grid, match):
+    out = tmp_path / "sweep"
+    with pytest.raises(ConfigError, match=match):
+        run_sweep(experiment, out, episodes=1, workers=1, tiny=True,
+                  settings=parse_set(experiment, sets), grid=parse_grid(experiment, grid))
+    assert not out.exists()  # nothing written, no episode run
+
+
+def test_bad_grid_on_the_command_line_writes_nothing(tmp_path, capsys):
+    from russ_sim.cli import main
+
+    out = tmp_path / "sweep"
+    with pytest.raises(SystemExit, match=r"russ-sim sweep: dice_lag_frames=0 is not valid: must be >= 1 camera frames"):
+        main(["sweep", "motion", "--tiny", "--grid", "dice_lag_frames=0,6", "--out", str(out)])
+    assert not out.exists()
+
+
+def test_list_names_the_ablation_switches(capsys):
+    from russ_sim.cli import main
+
+    assert set(ABLATION_SWITCHES) <= set(FIELD_NAMES) and set(ABLATION_SWITCHES) <= set(RULES)
+    assert main(["sweep", "--list"]) == 0
+    out = capsys.readouterr().out
+    for key in ABLATION_SWITCHES:
+        assert f"\n  {key} " in out
+    assert "trigger_mode" in out and "one of ('segments', 'global')" in out
+
+
+def test_a_resume_with_other_settings_is_refused(tmp_path):
+    settings, grid, _ = make_arms("motion", {}, {"dice_threshold": [0.9, 0.95]}, tiny=True)
+    _check_manifest(tmp_path, "motion", True, settings, grid)
+    _check_manifest(tmp_path, "motion", True, settings, grid)  # the same sweep resumes
+    for other in ({"grid": {"dice_threshold": [0.9, 0.97]}}, {"grid": {}}, {"settings": {"mask_backend": "oracle"}}):
+        with pytest.raises(ValueError, match=r"holds a different sweep \((grid|settings): .* there, .* asked\)"):
+            run_sweep("motion", tmp_path, episodes=1, workers=1, tiny=True,
+                      **{"settings": settings, "grid": grid, **other})
+    assert not (tmp_path / RESULTS).exists()
+
+
+def test_a_manifest_without_settings_still_resumes(tmp_path):
+    (tmp_path / MANIFEST).write_text('{"experiment": "motion", "tiny": true}')
+    _check_manifest(tmp_path, "motion", True)
+    with pytest.raises(ValueError, match="different sweep"):
+        _check_manifest(tmp_path, "motion", True, {}, {"dice_threshold": [0.9, 0.95]})
+
+
+def test_paired_statistics_against_known_values():
+    ref = {f"s{i}": {"gap": float(i), "same": 1.0} for i in range(6)}
+    arm = {f"s{i}": {"gap": float(i) + 0.5 + 0.1 * i, "same": 1.0} for i in range(6)}
+    arm["s5"]["gap"] = None  # not measured in this episode: the pair is left out
+    res = paired(ref, arm)
+    g = res["gap"]
+    assert g["episodes"] == ["s0", "s1", "s2", "s3", "s4"]
+    assert g["diff"] == pytest.approx([0.5, 0.6, 0.7, 0.8, 0.9])
+    assert g["p"] == pytest.approx(2 / 2 ** 5)  # exact two-sided signed-rank: every difference positive
+    assert res["same"]["p"] is None and not res["same"]["diff"].any()
+
+
+# --- end to end --------------------------------------------------------------------------------
+def _ablation_checks(out, experiment, arm_key, values, seeds_per_arm):
+    rows = read_results(out)
+    assert all(r["status"] == "ok" for r in rows), [r.get("error") for r in rows]
+    by_arm = {}
+    for r in rows:
+        assert r["key"].split("/")[0] == f"{arm_key}={str(r['arm'][arm_key]).lower()}"
+        assert r["settings"][arm_key] == r["arm"][arm_key] == r["config"][arm_key]  # findable by name
+        by_arm.setdefault(r["arm"][arm_key], []).append((r["key"].split("/", 1)[1], r["seed"]))
+    assert sorted(by_arm) == sorted(values)
+    pairs = [sorted(v) for v in by_arm.values()]
+    assert pairs[0] == pairs[1] and len(pairs[0]) == seeds_per_arm  # the same episodes, the same seeds
+    report = (out / "report.md").read_text()
+    assert f"Ablation `{experiment}`, 2 arms" in report and "## Paired comparison" in report
+    for k, v in enumerate(values):
+        assert f"`{arm_key}={str(v).lower()}` | {seeds_per_arm}/{seeds_per_arm} |" in report
+        assert (out / "arms" / f"arm-{k}" / "report.md").exists()
+    assert "Wilcoxon" in report and (out / "ablation.png").stat().st_size > 5000
+    return rows, report
+
+
+@pytest.mark.slow
+def test_two_arm_registration_ablation_end_to_end(tmp_path):
+    out = tmp_path / "icp"
+    r = run_sweep("icp-convergence", out, episodes=2, workers=1, tiny=True, grid={"registration_frames": [1, 5]})
+    assert r == {"ran": 4, "skipped": 0, "failed": 0, "report": out / "report.md", "arms": 2}
+    rows, report = _ablation_checks(out, "icp-convergence", "registration_frames", [1, 5], 2)
+    # one averaged depth frame is noisier: a higher ICP residual on every seed
+    res = {(r["arm"]["registration_frames"], r["seed"]): r["result"]["rmse_mm"] for r in rows}
+    assert all(res[1, s] > res[5, s] for s in {r["seed"] for r in rows})
+    assert "| final ICP residual (mm) | `registration_frames=5` | 2 |" in report
+    again = run_sweep("icp-convergence", out, episodes=2, workers=1, tiny=True, grid={"registration_frames": [1, 5]})
+    assert again["ran"] == 0 and again["skipped"] == 4
+    with pytest.raises(ValueError, match="holds a different sweep"):
+        run_sweep("icp-convergence", out, episodes=2, workers=1, tiny=True, grid={"registration_frames": [1, 3]})
+
+
+@pytest.mark.slow
+def test_two_arm_dice_threshold_ablation_on_motion(tmp_path):
+    out = tmp_path / "motion"
+    r = run_sweep("motion", out, episodes=1, workers=1, tiny=True, grid={"dice_threshold": [0.9, 0.95]})
+    assert r["failed"] == 0 and r["ran"] == 4
+    rows, report = _ablation_checks(out, "motion", "dice_threshold", [0.9, 0.95], 2)
+    assert all(r["result"]["moves_detected"] == 1 for r in rows)
+    assert "| e_mc, marker (mm) | `dice_threshold=0.95` | 2 |" in report
+    assert "| detection delay (s) | `dice_threshold=0.95` | 2 |" in report

@@ -1,8 +1,10 @@
 """The paper's Sec. IV experiments as sweeps: how each is split into episodes, what one
 episode runs, and (in report.py) how the results are tabulated against the paper.
 
-Every episode is a pure function of (experiment, seed, params, tiny): the same seeds
-give the same results on the local pool and on Ray. Ground truth is read for the
+Every episode is a pure function of (experiment, seed, params, settings, tiny): the same
+seeds give the same results on the local pool and on Ray. `settings` (`russ-sim sweep --set`
+and one arm of `--grid`) are TaskConfig fields for the experiments that run env episodes
+(`confidence`, `motion`, `stitching`) and the experiment's own settings otherwise. Ground truth is read for the
 metrics only; the pipeline under test (policy, registration, segmenter) never sees it.
 """
 
@@ -28,6 +30,40 @@ class Experiment:
     default_episodes: int
     episodes: Callable[[int, bool], list[dict]]  # (n, tiny) → specs {"key", "seed", "params"}
     run: Callable[[dict, bool], tuple[dict, dict]]  # (spec, tiny) → (result, resolved settings)
+    # env episodes: (spec, tiny) → (task, TaskConfig overrides, stop condition); None: not an env experiment
+    task: Callable[[dict, bool], tuple[str, dict, Callable | None]] | None = None
+    fixed: tuple[str, ...] = ()  # TaskConfig fields the experiment sets per episode (not settable)
+    own: tuple[str, ...] = ()  # the experiment's own settings (OWN_SETTINGS)
+
+
+# Settings of the experiments that run no env episode: name → (type, rule, what it is).
+# registration_frames takes the TaskConfig field's type and rule.
+def _own_settings() -> dict:
+    from russ_sim.config import RULES, number
+
+    return {"images": (int, number(1, why="held-out renders per episode"), "renders per episode"),
+            "registration_frames": (int, RULES["registration_frames"], "depth frames averaged into P_c")}
+
+
+# The TaskConfig fields that switch a part of the pipeline on, off or to another method
+# (`russ-sim sweep --list`); any other field can be set or gridded as well.
+ABLATION_SWITCHES = {
+    "mask_backend": "arm mask for registration and the Dice trigger (learned UNet, colour/depth threshold, ground truth)",
+    "oracle_transform": "the true phantom transform instead of the registration",
+    "trigger_mode": "Dice trigger (Eq. 6): per slice with averaged masks, or the paper's whole-mask rule",
+    "dice_threshold": "T_dice of Eq. 6",
+    "dice_lag_frames": "j of Eq. 6 (camera frames between the compared masks)",
+    "registration_frames": "depth frames averaged into the camera cloud P_c",
+    "resume_without_marker": "resume after a move without the ArUco check of Eq. 7 when the marker is hidden",
+    "resume_threshold_m": "e_mc below which the scan resumes (Eq. 7)",
+    "confidence_correction": "in-plane probe correction from the confidence map (Eq. 4-5)",
+    "correction_threshold_deg": "|theta_c| below which no correction is made",
+    "n_update": "poses one correction is spread over (Eq. 5)",
+    "fine_adjustment": "fine adjustment of the stitched sweeps (Eq. 8-9)",
+    "depth_noise": "the depth camera's noise model (an error source)",
+    "plan_tilt_error_deg": "an in-plane tilt error of every planned pose (an error source)",
+    "sensor_latency_frames": "sensor frames observed one period after exposure",
+}
 
 
 def _spec(key: str, seed: int, **params) -> dict:
@@ -75,8 +111,9 @@ def _seg_run(spec: dict, tiny: bool) -> tuple[dict, dict]:
     from russ_sim.training.evaluate import evaluate_segmentation
 
     p = spec["params"]
-    r = evaluate_segmentation(p["variant"], p["images"], spec["seed"], ("learned", "threshold"), progress=False)
-    return r, {"variant": p["variant"], "images": p["images"], "frame_size": r["frame_size"], "torch_threads": 1}
+    images = spec.get("settings", {}).get("images", p["images"])
+    r = evaluate_segmentation(p["variant"], images, spec["seed"], ("learned", "threshold"), progress=False)
+    return r, {"variant": p["variant"], "images": images, "frame_size": r["frame_size"], "torch_threads": 1}
 
 
 # --- CT → camera ICP convergence ---------------------------------------------------------
@@ -85,12 +122,13 @@ def _icp_episodes(n: int, tiny: bool) -> list[dict]:
 
 
 def _icp_run(spec: dict, tiny: bool) -> tuple[dict, dict]:
-    from russ_sim.registration import skin_template
+    from russ_sim.registration import REGISTRATION_FRAMES, skin_template
     from russ_sim.registration.ct import CT_CONFIG, register_ct
 
     rig = _rig(spec["seed"])
     move = rig.random_move(np.random.default_rng(spec["seed"]))
-    cloud = rig.cloud()
+    frames = spec.get("settings", {}).get("registration_frames", REGISTRATION_FRAMES)
+    cloud = rig.cloud(frames=frames)
     t0 = time.perf_counter()
     ct = register_ct(cloud)
     dt = time.perf_counter() - t0
@@ -100,7 +138,7 @@ def _icp_run(spec: dict, tiny: bool) -> tuple[dict, dict]:
            "success": bool(ct.result.success), "rmse_mm": 1e3 * float(ct.result.rmse), "fitness": float(ct.result.fitness),
            "icp_iterations": len(h), "rmse_history_mm": h.tolist(), "time_ms": 1e3 * dt, **_pose_error(rig, ct.T_base_ct)}
     return out, {"registration": _config_dict(CT_CONFIG), "mask": "ground-truth arm segmentation",
-                 "depth_noise": True}
+                 "depth_noise": True, "registration_frames": frames}
 
 
 def _config_dict(c) -> dict:
@@ -113,12 +151,13 @@ def _crop_episodes(n: int, tiny: bool) -> list[dict]:
 
 
 def _crop_run(spec: dict, tiny: bool) -> tuple[dict, dict]:
-    from russ_sim.registration import PAPER_CROPS, CameraCloud, crop_principal
+    from russ_sim.registration import PAPER_CROPS, REGISTRATION_FRAMES, CameraCloud, crop_principal
     from russ_sim.registration.ct import crop_config, register_ct
 
     rig = _rig(spec["seed"])
     rig.random_move(np.random.default_rng(spec["seed"]))
-    cloud = rig.cloud()
+    frames = spec.get("settings", {}).get("registration_frames", REGISTRATION_FRAMES)
+    cloud = rig.cloud(frames=frames)
     out = {}
     for name, keep in PAPER_CROPS.items():
         pts = crop_principal(cloud.points, keep)
@@ -131,10 +170,17 @@ def _crop_run(spec: dict, tiny: bool) -> tuple[dict, dict]:
                      "icp_iterations": len(r.rmse_history), "time_ms": 1e3 * (time.perf_counter() - t0),
                      **_pose_error(rig, ct.T_base_ct)}
     return out, {"crops": {k: list(v) for k, v in PAPER_CROPS.items()}, "registration": _config_dict(crop_config()),
-                 "mask": "ground-truth arm segmentation"}
+                 "mask": "ground-truth arm segmentation", "registration_frames": frames}
 
 
 # --- episodes of the env + policy -----------------------------------------------------------
+def _env_run(name: str) -> Callable[[dict, bool], tuple[dict, dict]]:
+    def run(spec: dict, tiny: bool) -> tuple[dict, dict]:
+        task, overrides, until = EXPERIMENTS[name].task(spec, tiny)
+        return _episode(spec["seed"], task, until=until, **overrides)
+    return run
+
+
 def _episode(seed: int, task: str, until=None, **overrides) -> tuple[dict, dict]:
     from russ_sim.episode import run_episode
     from russ_sim.config import load_task
@@ -154,9 +200,9 @@ def _conf_episodes(n: int, tiny: bool) -> list[dict]:
             for i in range(n) for on in (False, True)]
 
 
-def _conf_run(spec: dict, tiny: bool) -> tuple[dict, dict]:
+def _conf_task(spec: dict, tiny: bool):
     settings = dict(CONFIDENCE_SETTINGS, sweep_length_m=0.03 if tiny else CONFIDENCE_SETTINGS["sweep_length_m"])
-    return _episode(spec["seed"], "fast_scan", confidence_correction=spec["params"]["correction"], **settings)
+    return "fast_scan", {**settings, **spec.get("settings", {}), "confidence_correction": spec["params"]["correction"]}, None
 
 
 # motion compensation (e_mc): the episode ends once e_mc is measured — the rest of the
@@ -174,13 +220,12 @@ def _e_mc_measured(policy, env) -> bool:
     return policy.failure is not None or any(e.kind == "e_mc" and starts and e.time > starts[0] for e in policy.events)
 
 
-def _motion_run(spec: dict, tiny: bool) -> tuple[dict, dict]:
+def _motion_task(spec: dict, tiny: bool):
     # tiny: the fast preset's sensor rates (lower than the paper's), an earlier move
     task = "fast_scan" if tiny else "motion_aware_scan"
     window = (7.5, 8.0) if tiny else MOTION_SETTINGS["move_window_s"]
-    s, cfg = _episode(spec["seed"], task, until=_e_mc_measured, moves=1, move_window_s=window,
-                      move_case=spec["params"]["case"])
-    return s, cfg
+    return task, {**MOTION_SETTINGS, "move_window_s": window, **spec.get("settings", {}),
+                  "move_case": spec["params"]["case"]}, _e_mc_measured
 
 
 # stitching: full sweeps with one move; gaps at the junction for the three methods
@@ -191,29 +236,31 @@ def _stitch_episodes(n: int, tiny: bool) -> list[dict]:
     return [_spec(f"seed-{i:03d}", SEED_BASE + 900 + i) for i in range(n)]
 
 
-def _stitch_run(spec: dict, tiny: bool) -> tuple[dict, dict]:
+def _stitch_task(spec: dict, tiny: bool):
     settings = dict(STITCH_SETTINGS)
     if tiny:
         settings.update(sweep_length_m=0.05, move_window_s=(8.0, 8.5))
-    return _episode(spec["seed"], "fast_scan", **settings)
+    return "fast_scan", {**settings, **spec.get("settings", {})}, None
 
 
 EXPERIMENTS: dict[str, Experiment] = {e.name: e for e in (
     Experiment("segmentation", "Table I: arm / forearm segmentation, Dice and ms per image on held-out renders",
                "Dice 0.94 ± 0.04 (phantom, 633 images) / 0.95 ± 0.03 (forearm, 704); 5.3 / 5.4 ms on a GTX 1080",
-               8, _seg_episodes, _seg_run),
+               8, _seg_episodes, _seg_run, own=("images",)),
     Experiment("icp-convergence", "CT → camera registration: ICP residual per iteration over random phantom poses",
                "MSE converges to 0.2 mm after 25 iterations; final 0.16 mm (P_ct 1379 pts, P_c 925 pts)",
-               10, _icp_episodes, _icp_run),
+               10, _icp_episodes, _icp_run, own=("registration_frames",)),
     Experiment("icp-crop", "ICP under occlusion: P_c cropped along its first principal axis",
                "10 / 20 / 40 % / 10+90 %: converged after 64, 68, 83, 168 iterations; final MSE 0.3, 1.6, 4.4, 2.7 mm; "
-               "~336 ms per registration", 10, _crop_episodes, _crop_run),
+               "~336 ms per registration", 10, _crop_episodes, _crop_run, own=("registration_frames",)),
     Experiment("confidence", "Confidence correction (Eq. 4–5) on vs off on the same tilted path",
-               "without: artery partly out of view; with: complete", 4, _conf_episodes, _conf_run),
+               "without: artery partly out of view; with: complete", 4, _conf_episodes, _env_run("confidence"),
+               task=_conf_task, fixed=("confidence_correction",)),
     Experiment("motion", "Motion compensation: e_mc after random moves, case 1 (robot away) and case 2 (in contact)",
                "e_mc 6.1 ± 1.6 mm (case 1) / 6.9 ± 1.6 mm (case 2), 20 moves each; both normal (Lilliefors); "
-               "t-test p = 0.14", 20, _motion_episodes, _motion_run),
+               "t-test p = 0.14", 20, _motion_episodes, _env_run("motion"),
+               task=_motion_task, fixed=("move_case",)),
     Experiment("stitching", "Stitching the sweeps before and after a move: none / registration / + fine adjustment",
                "gap and dislocation at the junction removed only by the fine adjustment", 6,
-               _stitch_episodes, _stitch_run),
+               _stitch_episodes, _env_run("stitching"), task=_stitch_task),
 )}

@@ -231,29 +231,183 @@ SECTIONS = {"segmentation": _segmentation, "icp-convergence": _icp_convergence, 
             "confidence": _confidence, "motion": _motion, "stitching": _stitching}
 
 
-def write_report(out: Path, experiment: str, keys: list[str] | None = None) -> Path:
-    """Write out/report.md (atomically) from out/results.jsonl; returns its path."""
-    from russ_sim.experiments.paper import EXPERIMENTS
-    from russ_sim.experiments.sweep import finished, read_results
+# --- ablations: each experiment's main figures per episode, compared arm against arm ---------
+def _first(v):
+    return v[0] if v else None
 
-    out = Path(out)
-    exp = EXPERIMENTS[experiment]
-    all_rows = read_results(out)
-    done = finished(all_rows)
-    keys = keys if keys is not None else sorted(done)
-    rows = [done[k] for k in keys if k in done]
-    failed = {r["key"] for r in all_rows if r.get("status") == "error"} - set(done)
-    lines = [f"# Sweep `{experiment}`: {exp.summary}", "",
-             f"{len(rows)} of {len(keys)} episodes finished" + (f", {len(failed)} failed ({', '.join(sorted(failed))})"
+
+def _seg_metrics(r: dict) -> dict:
+    return {f"Dice, {b}": x["dice_mean"] for b, x in r["backends"].items()}
+
+
+def _icp_metrics(r: dict) -> dict:
+    return {"final ICP residual (mm)": r["rmse_mm"], "true translation error (mm)": r["trans_err_mm"],
+            "true rotation error (deg)": r["rot_err_deg"], "true artery error, max (mm)": r["artery_err_max_mm"]}
+
+
+def _crop_metrics(r: dict) -> dict:
+    return {f"crop {n}: true artery error, max (mm)": x["artery_err_max_mm"] for n, x in r.items()}
+
+
+def _conf_metrics(r: dict) -> dict:
+    return {"vessel fully in view (fraction)": r["vessel_in_view_fraction"],
+            "confidence corrections": r["confidence_corrections"]}
+
+
+def _motion_metrics(r: dict) -> dict:
+    return {"e_mc, marker (mm)": _first(r["e_mc_mm"]), "e_mc, true marker poses (mm)": _first(r["e_mc_true_mm"]),
+            "detection delay (s)": _first(r["detection_delay_s"]), "vessel fully in view (fraction)": r["vessel_in_view_fraction"]}
+
+
+def _stitch_metrics(r: dict) -> dict:
+    return {**{f"junction gap, {m} (mm)": r["stitch_gap_mm"][m] for m in ("none", "registration", "fine")},
+            "centerline error (mm)": r["centerline_error_mm"]}
+
+
+METRICS = {"segmentation": _seg_metrics, "icp-convergence": _icp_metrics, "icp-crop": _crop_metrics,
+           "confidence": _conf_metrics, "motion": _motion_metrics, "stitching": _stitch_metrics}
+
+
+def _finite(v) -> bool:
+    return v is not None and np.isfinite(float(v))
+
+
+def paired(ref: dict[str, dict], other: dict[str, dict]) -> dict[str, dict]:
+    """Per metric: the episodes (same seed and params) both arms measured it in, the values
+    of each arm and the differences other − reference, and the Wilcoxon signed-rank test."""
+    from scipy import stats
+
+    out = {}
+    for name in dict.fromkeys(k for m in ref.values() for k in m):
+        keys = [k for k in ref if k in other and _finite(ref[k].get(name)) and _finite(other[k].get(name))]
+        a = np.array([ref[k][name] for k in keys], float)
+        b = np.array([other[k][name] for k in keys], float)
+        d = b - a
+        p = None
+        if len(d) and np.any(d != 0):
+            p = float(stats.wilcoxon(b, a, alternative="two-sided").pvalue)
+        out[name] = {"episodes": keys, "ref": a, "arm": b, "diff": d, "p": p}
+    return out
+
+
+def _ablation(experiment: str, arms: list[dict], done: dict[str, dict], out: Path) -> list[str]:
+    metrics = METRICS[experiment]
+    per_arm = []
+    for a in arms:
+        vals = {}
+        for key in a["keys"]:
+            if key in done:
+                base = key.split("/", 1)[1]
+                vals[base] = metrics(done[key]["result"])
+        per_arm.append(vals)
+    ref = arms[0]
+    lines = ["## Paired comparison", "",
+             f"Every arm ran the same episodes (seeds); each arm is compared with the reference arm "
+             f"`{ref['label']}` on the episodes both finished: per-episode difference arm − reference, its "
+             "mean ± SD, the arm's value higher in how many episodes, and the two-sided Wilcoxon signed-rank "
+             "test (scipy.stats.wilcoxon; exact for small samples without ties). A rank test, not the paired "
+             "t-test: gaps, e_mc and in-view fractions are skewed or bounded and the arms have few episodes. "
+             "With n pairs its smallest possible p is 2/2^n (0.5 at n = 2, < 0.05 from n = 6); "
+             "p is — when every difference is 0.", "",
+             "| metric | arm | pairs | reference | arm | difference (arm − reference) | arm higher | Wilcoxon p |",
+             "|---|---|---|---|---|---|---|---|"]
+    for a, vals in zip(arms[1:], per_arm[1:]):
+        for name, x in paired(per_arm[0], vals).items():
+            n = len(x["diff"])
+            p = "—" if x["p"] is None else f"{x['p']:.3f}"
+            lines.append(f"| {name} | `{a['label']}` | {n} | {_ms(x['ref'], '.3f')} | {_ms(x['arm'], '.3f')} | "
+                         f"{_ms(x['diff'], '.3f')} | {int(np.sum(x['diff'] > 0))}/{n} | {p} |")
+    names = list(dict.fromkeys(k for vals in per_arm for m in vals.values() for k in m))
+    if names:
+        ncols = min(3, len(names))
+        nrows = -(-len(names) // ncols)
+        fig, axes = _figure(nrows, ncols, figsize=(4.2 * ncols, 3.3 * nrows))
+        axes = np.atleast_1d(axes).ravel()
+        x = np.arange(len(arms))
+        episodes = sorted(set().union(*[set(v) for v in per_arm]))
+        for ax, name in zip(axes, names):
+            for ep in episodes:
+                y = [vals.get(ep, {}).get(name) for vals in per_arm]
+                y = [float(v) if _finite(v) else np.nan for v in y]
+                ax.plot(x, y, "o-", lw=0.8, ms=3, alpha=0.7, label=ep)
+            ax.set(xticks=x, title=name)
+            ax.set_xticklabels([a["label"] for a in arms], rotation=20, ha="right", fontsize=7)
+            ax.title.set_fontsize(8)
+        if len(episodes) <= 12:
+            axes[0].legend(fontsize=6, title="episode", title_fontsize=6)
+        for ax in axes[len(names):]:
+            ax.set_visible(False)
+        fig.suptitle("per episode (same seed) across the arms", fontsize=9)
+        lines += ["", "One line per episode (same seed and parameters) across the arms.", "",
+                  f"![paired comparison]({_save(fig, out / 'ablation.png')})"]
+    return lines
+
+
+def _header(experiment: str, rows: list[dict], keys: list[str], failed: set, title: str) -> list[str]:
+    exp_summary = _exp(experiment).summary
+    return [f"# {title}: {exp_summary}", "",
+            f"{len(rows)} of {len(keys)} episodes finished" + (f", {len(failed)} failed ({', '.join(sorted(failed))})"
                                                               if failed else "")
-             + f"; report written {time.strftime('%Y-%m-%d %H:%M')}; russ_sim {rows[0]['version'] if rows else '?'}"
-             + (" — **tiny settings** (test size, not the paper's)" if rows and rows[0].get("tiny") else "") + ".",
-             "", f"Paper: {exp.paper}.", ""]
+            + f"; report written {time.strftime('%Y-%m-%d %H:%M')}; russ_sim {rows[0]['version'] if rows else '?'}"
+            + (" — **tiny settings** (test size, not the paper's)" if rows and rows[0].get("tiny") else "") + ".",
+            "", f"Paper: {_exp(experiment).paper}.", ""]
+
+
+def _exp(experiment: str):
+    from russ_sim.experiments.paper import EXPERIMENTS
+
+    return EXPERIMENTS[experiment]
+
+
+def _settings_line(settings: dict) -> list[str]:
+    from russ_sim.experiments.ablation import arm_label
+
+    return [f"Settings of every episode (`--set`): `{arm_label(settings)}`.", ""] if settings else []
+
+
+def _section_report(out: Path, experiment: str, rows: list[dict], keys: list[str], failed: set, title: str,
+                    settings: dict) -> Path:
+    lines = _header(experiment, rows, keys, failed, title) + _settings_line(settings)
     if rows:
         lines += SECTIONS[experiment](rows, out)
         wall = [r["wall_s"] for r in rows]
         lines += ["", f"Wall time per episode: median {np.median(wall):.1f} s, total {sum(wall) / 60:.1f} worker-minutes. "
                       "Per-episode results with the resolved settings: `results.jsonl`."]
+    path = out / "report.md"
+    write_text(path, "\n".join(lines) + "\n")
+    return path
+
+
+def write_report(out: Path, experiment: str, keys: list[str] | None = None, arms: list[dict] | None = None,
+                 settings: dict | None = None) -> Path:
+    """Write out/report.md (atomically) from out/results.jsonl; returns its path.
+    arms (an ablation, russ_sim.experiments.ablation.make_arms with each arm's "keys"): the
+    report compares the arms, each arm's own report going to out/arms/arm-K/report.md."""
+    from russ_sim.experiments.sweep import finished, read_results
+
+    out = Path(out)
+    all_rows = read_results(out)
+    done = finished(all_rows)
+    keys = keys if keys is not None else sorted(done)
+    rows = [done[k] for k in keys if k in done]
+    failed = {r["key"] for r in all_rows if r.get("status") == "error"} - set(done)
+    if not arms:
+        return _section_report(out, experiment, rows, keys, failed, f"Sweep `{experiment}`", settings or {})
+    lines = _header(experiment, rows, keys, failed, f"Ablation `{experiment}`, {len(arms)} arms") + _settings_line(settings or {})
+    lines += ["| arm | grid settings | episodes finished | its report |", "|---|---|---|---|"]
+    for k, a in enumerate(arms):
+        sub = out / "arms" / f"arm-{k}"
+        sub.mkdir(parents=True, exist_ok=True)
+        arm_rows = [done[key] for key in a["keys"] if key in done]
+        _section_report(sub, experiment, arm_rows, a["keys"], failed & set(a["keys"]),
+                        f"Arm `{a['label']}` of the ablation `{experiment}`", {**(settings or {}), **a["arm"]})
+        lines.append(f"| {k}{' (reference)' if k == 0 else ''} | `{a['label']}` | {len(arm_rows)}/{len(a['keys'])} | "
+                     f"[arms/arm-{k}/report.md](arms/arm-{k}/report.md) |")
+    lines += [""] + _ablation(experiment, arms, done, out)
+    if rows:
+        wall = [r["wall_s"] for r in rows]
+        lines += ["", f"Wall time per episode: median {np.median(wall):.1f} s, total {sum(wall) / 60:.1f} worker-minutes. "
+                      "Per-episode results with the arm (`arm`) and all settings (`settings`, `config`): `results.jsonl`."]
     path = out / "report.md"
     write_text(path, "\n".join(lines) + "\n")
     return path

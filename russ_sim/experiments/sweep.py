@@ -6,8 +6,12 @@ finished and runs the rest; a line cut short by a kill is dropped (the file is r
 without it, atomically). Failed episodes are recorded with their traceback, reported,
 and retried by the next run. A line that parses but is not a results row (hand-edited,
 keys missing) is reported with its line number, moved to DIR/results.rejected.jsonl and its
-episode run again. DIR/sweep.json pins the experiment and its settings so a resume cannot
-mix two different sweeps in one file.
+episode run again. DIR/sweep.json pins the experiment, its settings (--set) and its grid
+(--grid) so a resume cannot mix two different sweeps in one file.
+
+Ablations: `settings` apply to every episode, `grid` makes arms (the cartesian product of its
+values), each arm running the same episodes (seeds); a grid arm's episode keys are
+`ARM/KEY` and its rows carry `arm` (the grid values) and `settings` (all of them).
 
 Processes: pool workers end with their driver (parent-death signal and a parent-pid
 watch), and a SIGTERM to the driver stops the pool at once (finished episodes are on
@@ -165,7 +169,7 @@ def run_one(experiment: str, spec: dict, tiny: bool) -> dict:
         _worker_init()
     t0 = time.perf_counter()
     row = {"experiment": experiment, "key": spec["key"], "seed": spec["seed"], "params": spec["params"],
-           "tiny": tiny, "version": _version(), "host": socket.gethostname(), "pid": os.getpid()}
+           "arm": spec.get("arm", {}), "settings": spec.get("settings", {}), "tiny": tiny, "version": _version(), "host": socket.gethostname(), "pid": os.getpid()}
     try:
         result, config = EXPERIMENTS[experiment].run(spec, tiny)
         row.update(status="ok", result=result, config=config)
@@ -176,15 +180,18 @@ def run_one(experiment: str, spec: dict, tiny: bool) -> dict:
     return row
 
 
-def _check_manifest(out: Path, experiment: str, tiny: bool) -> None:
+def _check_manifest(out: Path, experiment: str, tiny: bool, settings: dict | None = None,
+                    grid: dict | None = None) -> None:
     path = out / MANIFEST
-    want = {"experiment": experiment, "tiny": tiny}
+    want = {"experiment": experiment, "tiny": tiny, "settings": settings or {}, "grid": grid or {}}
     if path.exists():
         have = json.loads(path.read_text())
+        have.setdefault("settings", {})  # a manifest written before settings were pinned: none
+        have.setdefault("grid", {})
         clash = {k: (have.get(k), v) for k, v in want.items() if have.get(k) != v}
         if clash:
             raise ValueError(f"{out} holds a different sweep ({', '.join(f'{k}: {a!r} there, {b!r} asked' for k, (a, b) in clash.items())}); "
-                             "use another --out or the same settings")
+                             "use another --out or the same experiment, --tiny, --set and --grid")
         return
     write_text(path, json.dumps({**want, "version": _version(), "created": time.strftime("%Y-%m-%dT%H:%M:%S%z"),
                                     "python": platform.python_version(), "machine": platform.platform(),
@@ -311,10 +318,21 @@ def _on_sigterm(signum, frame) -> None:
     raise _Terminated(128 + signum)
 
 
+def arm_specs(specs: list[dict], arms: list[dict]) -> list[dict]:
+    """Every episode of `specs` in every arm, arm after arm for each episode (so the pairs of a
+    cut-short sweep are complete); keys `ARM/KEY` when there is a grid."""
+    return [{**s, "key": f"{a['label']}/{s['key']}" if a["label"] else s["key"], "arm": a["arm"],
+             "settings": a["settings"]} for s in specs for a in arms]
+
+
 def run_sweep(experiment: str, out: Path, episodes: int | None = None, workers: int = 2, ray_address: str | None = None,
-              tiny: bool = False, on_row: Callable[[dict], None] | None = None) -> dict:
+              tiny: bool = False, on_row: Callable[[dict], None] | None = None, settings: dict | None = None,
+              grid: dict | None = None) -> dict:
     """Run the episodes of `experiment` not yet in out/results.jsonl; then write the report.
-    Returns {"ran", "skipped", "failed", "report"}."""
+    `settings`: {key: value} for every episode; `grid`: {key: [values]}, one arm per
+    combination (russ_sim.experiments.ablation; validated before anything is written).
+    Returns {"ran", "skipped", "failed", "report", "arms"}."""
+    from russ_sim.experiments.ablation import make_arms
     from russ_sim.experiments.paper import EXPERIMENTS
     from russ_sim.experiments.report import write_report
 
@@ -326,12 +344,13 @@ def run_sweep(experiment: str, out: Path, episodes: int | None = None, workers: 
     n = exp.default_episodes if episodes is None else episodes
     if n < 1:
         raise ValueError(f"episodes must be >= 1, got {n}")
+    settings, grid, arms = make_arms(experiment, settings, grid, tiny)
     if ray_address:
         _check_reachable(ray_address)  # before any file is written
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
-    _check_manifest(out, experiment, tiny)
-    specs = exp.episodes(n, tiny)
+    _check_manifest(out, experiment, tiny, settings, grid)
+    specs = arm_specs(exp.episodes(n, tiny), arms)
     done = finished(read_results(out, repair=True))
     todo = [s for s in specs if s["key"] not in done]
     skipped = len(specs) - len(todo)
@@ -366,5 +385,7 @@ def run_sweep(experiment: str, out: Path, episodes: int | None = None, workers: 
         finally:
             if catch:
                 signal.signal(signal.SIGTERM, signal.SIG_DFL)
-    report = write_report(out, experiment, [s["key"] for s in specs])
-    return {"ran": len(todo), "skipped": skipped, "failed": len(failed), "report": report}
+    report = write_report(out, experiment, [s["key"] for s in specs],
+                          arms=[{**a, "keys": [s["key"] for s in specs if s["arm"] == a["arm"]]} for a in arms]
+                          if grid else None, settings=settings)
+    return {"ran": len(todo), "skipped": skipped, "failed": len(failed), "report": report, "arms": len(arms)}
