@@ -280,7 +280,7 @@ def cmd_sweep(args: argparse.Namespace) -> int:
     from russ_sim.config import RULES, TaskConfig
     from russ_sim.experiments import EXPERIMENTS, run_sweep
     from russ_sim.experiments.ablation import label_value, make_arms, parse_grid, parse_set
-    from russ_sim.experiments.paper import ABLATION_SWITCHES, _own_settings
+    from russ_sim.experiments.paper import ABLATION_SWITCHES, own_settings
 
     if args.list:
         print("experiments:")
@@ -293,7 +293,7 @@ def cmd_sweep(args: argparse.Namespace) -> int:
         for key, what in ABLATION_SWITCHES.items():
             print(f"  {key:<24} {what}; default {label_value(getattr(default, key))}, {RULES[key].valid(default)}")
         print("own settings of the other experiments:")
-        for key, (_, rule, what) in _own_settings().items():
+        for key, (_, rule, what) in own_settings().items():
             print(f"  {key:<24} {what}; {rule.valid(default)}")
         print("example: russ-sim sweep stitching --grid fine_adjustment=true,false --episodes 10")
         return 0

@@ -16,7 +16,7 @@ from typing import Any
 import yaml
 
 from russ_sim.config import FIELD_NAMES, ConfigError, TaskConfig, _typed, load_task, parse_setting
-from russ_sim.experiments.paper import EXPERIMENTS, _own_settings
+from russ_sim.experiments.paper import EXPERIMENTS, own_settings
 
 
 def valid_keys(experiment: str) -> list[str]:
@@ -123,7 +123,7 @@ def _resolve(experiment: str, settings: Mapping, tiny: bool) -> dict:
     for key in settings:
         _check_key(experiment, key)
     if exp.task is None:
-        own = _own_settings()
+        own = own_settings()
         out = {}
         for key, value in settings.items():
             tp, rule, _ = own[key]

@@ -38,7 +38,7 @@ class Experiment:
 
 # Settings of the experiments that run no env episode: name → (type, rule, what it is).
 # registration_frames takes the TaskConfig field's type and rule.
-def _own_settings() -> dict:
+def own_settings() -> dict:
     from russ_sim.config import RULES, number
 
     return {"images": (int, number(1, why="held-out renders per episode"), "renders per episode"),

@@ -256,7 +256,8 @@ def _conf_metrics(r: dict) -> dict:
 
 def _motion_metrics(r: dict) -> dict:
     return {"e_mc, marker (mm)": _first(r["e_mc_mm"]), "e_mc, true marker poses (mm)": _first(r["e_mc_true_mm"]),
-            "detection delay (s)": _first(r["detection_delay_s"]), "vessel fully in view (fraction)": r["vessel_in_view_fraction"]}
+            "detection delay (s)": _first(r["detection_delay_s"]), "moves detected": r["moves_detected"],
+            "false stops": r["false_stops"], "vessel fully in view (fraction)": r["vessel_in_view_fraction"]}
 
 
 def _stitch_metrics(r: dict) -> dict:
