@@ -4,7 +4,12 @@ and `russ-sim sweep --set/--grid` runs arms on the same seeds with a paired repo
 import numpy as np
 import pytest
 
-from russ_sim.config import ConfigError, TaskConfig
+from russ_sim.config import FIELD_NAMES, RULES, ConfigError, TaskConfig
+from russ_sim.experiments import read_results, run_sweep
+from russ_sim.experiments.ablation import make_arms, parse_grid, parse_set, split_values
+from russ_sim.experiments.paper import ABLATION_SWITCHES
+from russ_sim.experiments.report import paired
+from russ_sim.experiments.sweep import MANIFEST, RESULTS, _check_manifest
 from russ_sim.perception import MotionTrigger
 from russ_sim.policy.motion_aware import trigger_config
 
@@ -38,12 +43,6 @@ def test_trigger_mode_global_is_the_papers_whole_mask_rule():
 
 
 # --- --set / --grid: parsing and validation ---------------------------------------------------
-from russ_sim.config import FIELD_NAMES, RULES  # noqa: E402
-from russ_sim.experiments import read_results, run_sweep  # noqa: E402
-from russ_sim.experiments.ablation import make_arms, parse_grid, parse_set, split_values  # noqa: E402
-from russ_sim.experiments.paper import ABLATION_SWITCHES  # noqa: E402
-from russ_sim.experiments.report import paired  # noqa: E402
-from russ_sim.experiments.sweep import MANIFEST, RESULTS, _check_manifest  # noqa: E402
 
 
 def test_grid_values_are_parsed_by_the_settings_layer():
