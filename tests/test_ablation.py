@@ -165,7 +165,9 @@ def test_two_arm_registration_ablation_end_to_end(tmp_path):
     # one averaged depth frame is noisier: a higher ICP residual on every seed
     res = {(r["arm"]["registration_frames"], r["seed"]): r["result"]["rmse_mm"] for r in rows}
     assert all(res[1, s] > res[5, s] for s in {r["seed"] for r in rows})
-    assert "| final ICP residual (mm) | `registration_frames=5` | 2 |" in report
+    line = next(x for x in report.splitlines() if x.startswith("| final ICP residual (mm) | `registration_frames=5` |"))
+    cells = [c.strip() for c in line.strip("|").split("|")]
+    assert cells[2] == "2" and cells[6] == "0 / 2" and float(cells[7]) == pytest.approx(0.5)  # exact: 2 / 2^2
     again = run_sweep("icp-convergence", out, episodes=2, workers=1, tiny=True, grid={"registration_frames": [1, 5]})
     assert again["ran"] == 0 and again["skipped"] == 4
     with pytest.raises(ValueError, match="holds a different sweep"):

@@ -305,19 +305,19 @@ def _ablation(experiment: str, arms: list[dict], done: dict[str, dict], out: Pat
     lines = ["## Paired comparison", "",
              f"Every arm ran the same episodes (seeds); each arm is compared with the reference arm "
              f"`{ref['label']}` on the episodes both finished: per-episode difference arm − reference, its "
-             "mean ± SD, the arm's value higher in how many episodes, and the two-sided Wilcoxon signed-rank "
+             "mean ± SD, in how many episodes the arm's value is higher / lower, and the two-sided Wilcoxon signed-rank "
              "test (scipy.stats.wilcoxon; exact for small samples without ties). A rank test, not the paired "
              "t-test: gaps, e_mc and in-view fractions are skewed or bounded and the arms have few episodes. "
              "With n pairs its smallest possible p is 2/2^n (0.5 at n = 2, < 0.05 from n = 6); "
              "p is — when every difference is 0.", "",
-             "| metric | arm | pairs | reference | arm | difference (arm − reference) | arm higher | Wilcoxon p |",
+             "| metric | arm | pairs | reference | arm | difference (arm − reference) | arm higher / lower | Wilcoxon p |",
              "|---|---|---|---|---|---|---|---|"]
     for a, vals in zip(arms[1:], per_arm[1:]):
         for name, x in paired(per_arm[0], vals).items():
             n = len(x["diff"])
             p = "—" if x["p"] is None else f"{x['p']:.3f}"
             lines.append(f"| {name} | `{a['label']}` | {n} | {_ms(x['ref'], '.3f')} | {_ms(x['arm'], '.3f')} | "
-                         f"{_ms(x['diff'], '.3f')} | {int(np.sum(x['diff'] > 0))}/{n} | {p} |")
+                         f"{_ms(x['diff'], '.3f')} | {int(np.sum(x['diff'] > 0))} / {int(np.sum(x['diff'] < 0))} | {p} |")
     names = list(dict.fromkeys(k for vals in per_arm for m in vals.values() for k in m))
     if names:
         ncols = min(3, len(names))
@@ -360,15 +360,15 @@ def _exp(experiment: str):
     return EXPERIMENTS[experiment]
 
 
-def _settings_line(settings: dict) -> list[str]:
+def _settings_line(settings: dict, what: str = "Settings of every episode (`--set`)") -> list[str]:
     from russ_sim.experiments.ablation import arm_label
 
-    return [f"Settings of every episode (`--set`): `{arm_label(settings)}`.", ""] if settings else []
+    return [f"{what}: `{arm_label(settings)}`.", ""] if settings else []
 
 
 def _section_report(out: Path, experiment: str, rows: list[dict], keys: list[str], failed: set, title: str,
-                    settings: dict) -> Path:
-    lines = _header(experiment, rows, keys, failed, title) + _settings_line(settings)
+                    settings: dict, what: str = "Settings of every episode (`--set`)") -> Path:
+    lines = _header(experiment, rows, keys, failed, title) + _settings_line(settings, what)
     if rows:
         lines += SECTIONS[experiment](rows, out)
         wall = [r["wall_s"] for r in rows]
@@ -401,7 +401,8 @@ def write_report(out: Path, experiment: str, keys: list[str] | None = None, arms
         sub.mkdir(parents=True, exist_ok=True)
         arm_rows = [done[key] for key in a["keys"] if key in done]
         _section_report(sub, experiment, arm_rows, a["keys"], failed & set(a["keys"]),
-                        f"Arm `{a['label']}` of the ablation `{experiment}`", {**(settings or {}), **a["arm"]})
+                        f"Arm `{a['label']}` of the ablation `{experiment}`", {**(settings or {}), **a["arm"]},
+                        "Settings of this arm's episodes (`--set` and its `--grid` values)")
         lines.append(f"| {k}{' (reference)' if k == 0 else ''} | `{a['label']}` | {len(arm_rows)}/{len(a['keys'])} | "
                      f"[arms/arm-{k}/report.md](arms/arm-{k}/report.md) |")
     lines += [""] + _ablation(experiment, arms, done, out)
