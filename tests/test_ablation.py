@@ -183,3 +183,16 @@ def test_two_arm_dice_threshold_ablation_on_motion(tmp_path):
     assert all(r["result"]["moves_detected"] == 1 for r in rows)
     assert "| e_mc, marker (mm) | `dice_threshold=0.95` | 2 |" in report
     assert "| detection delay (s) | `dice_threshold=0.95` | 2 |" in report
+
+
+def test_run_summary_prints_vessel_in_view(capsys):
+    import json
+    from pathlib import Path
+
+    from russ_sim.episode import print_summary
+
+    golden = json.loads((Path(__file__).parent / "golden" / "episode.json").read_text())["summary"]
+    timing = {"wall_time_s": 10.0, "real_time_factor": 1.5, "compute_threads": 1, "vessel_masks_wall_s": 0.5}
+    print_summary({**golden, **timing})
+    line = next(x for x in capsys.readouterr().out.splitlines() if "vessel fully in view" in x)
+    assert line.split()[-1] == f"{golden['vessel_in_view_fraction']:.3f}"
