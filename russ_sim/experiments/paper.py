@@ -4,8 +4,9 @@ episode runs, and (in report.py) how the results are tabulated against the paper
 Every episode is a pure function of (experiment, seed, params, settings, tiny): the same
 seeds give the same results on the local pool and on Ray. `settings` (`russ-sim sweep --set`
 and one arm of `--grid`) are TaskConfig fields for the experiments that run env episodes
-(`confidence`, `motion`, `stitching`) and the experiment's own settings otherwise. Ground truth is read for the
-metrics only; the pipeline under test (policy, registration, segmenter) never sees it.
+(`confidence`, `motion`, `stitching`) and the experiment's own settings otherwise. Ground
+truth is read for the metrics only; the pipeline under test (policy, registration,
+segmenter) never sees it.
 """
 
 from __future__ import annotations
@@ -33,7 +34,7 @@ class Experiment:
     # env episodes: (spec, tiny) → (task, TaskConfig overrides, stop condition); None: not an env experiment
     task: Callable[[dict, bool], tuple[str, dict, Callable | None]] | None = None
     fixed: tuple[str, ...] = ()  # TaskConfig fields the experiment sets per episode (not settable)
-    own: tuple[str, ...] = ()  # the experiment's own settings (OWN_SETTINGS)
+    own: tuple[str, ...] = ()  # the experiment's own settings (names in own_settings())
 
 
 # Settings of the experiments that run no env episode: name → (type, rule, what it is).

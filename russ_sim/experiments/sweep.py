@@ -169,7 +169,8 @@ def run_one(experiment: str, spec: dict, tiny: bool) -> dict:
         _worker_init()
     t0 = time.perf_counter()
     row = {"experiment": experiment, "key": spec["key"], "seed": spec["seed"], "params": spec["params"],
-           "arm": spec.get("arm", {}), "settings": spec.get("settings", {}), "tiny": tiny, "version": _version(), "host": socket.gethostname(), "pid": os.getpid()}
+           "arm": spec.get("arm", {}), "settings": spec.get("settings", {}), "tiny": tiny, "version": _version(),
+           "host": socket.gethostname(), "pid": os.getpid()}
     try:
         result, config = EXPERIMENTS[experiment].run(spec, tiny)
         row.update(status="ok", result=result, config=config)
@@ -186,7 +187,7 @@ def _check_manifest(out: Path, experiment: str, tiny: bool, settings: dict | Non
     want = {"experiment": experiment, "tiny": tiny, "settings": settings or {}, "grid": grid or {}}
     if path.exists():
         have = json.loads(path.read_text())
-        have.setdefault("settings", {})  # a manifest written before settings were pinned: none
+        have.setdefault("settings", {})  # a manifest without these keys: no settings, no grid
         have.setdefault("grid", {})
         clash = {k: (have.get(k), v) for k, v in want.items() if have.get(k) != v}
         if clash:
