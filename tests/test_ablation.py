@@ -70,6 +70,7 @@ def test_grid_values_are_parsed_by_the_settings_layer():
     ("stitching", [], ["dice_threshold=0.9,"], r"--grid dice_threshold=.*an empty value"),
     ("motion", ["scan_force_n=30"], [], r"^scan_force_n=30.0 is not valid: must be in \[0, max_force_n=20\] N"),
     ("motion", [], ["move_case=1,2"], r"^move_case is set per episode by the motion experiment"),
+    ("motion", [], ["dice_threshold=0.9"], r"--grid dice_threshold: needs two or more values .* --set dice_threshold=VALUE"),
     ("confidence", ["confidence_correction=false"], [], r"^confidence_correction is set per episode"),
     ("motion", ["no_such_key=1"], [], r"^motion has no setting 'no_such_key' \(TaskConfig fields; valid: moves, "),
     ("icp-crop", ["dice_threshold=0.9"], [], r"^icp-crop has no setting 'dice_threshold' .*valid: registration_frames\)"),
@@ -196,3 +197,46 @@ def test_run_summary_prints_vessel_in_view(capsys):
     print_summary({**golden, **timing})
     line = next(x for x in capsys.readouterr().out.splitlines() if "vessel fully in view" in x)
     assert line.split()[-1] == f"{golden['vessel_in_view_fraction']:.3f}"
+
+
+def _icp_row(key: str, seed: int, arm: dict, rmse: float, trans: float) -> dict:
+    result = {"success": True, "rmse_mm": rmse, "rmse_history_mm": [2.0, rmse], "icp_iterations": 2,
+              "points_ct": 1379, "points_camera": 900, "rot_err_deg": 0.1, "trans_err_mm": trans,
+              "artery_err_mean_mm": 0.2, "artery_err_max_mm": 0.3, "time_ms": 5.0}
+    return {"experiment": "icp-convergence", "key": key, "seed": seed, "params": {}, "arm": arm, "settings": arm,
+            "tiny": True, "version": "test", "status": "ok", "result": result, "config": {}, "wall_s": 1.0}
+
+
+def test_paired_report_from_known_rows(tmp_path):
+    """The report of a 2-arm sweep from rows whose values are known: the differences, the
+    higher / lower counts and the exact Wilcoxon p of 6 pairs, each arm's own report."""
+    import json
+
+    from russ_sim.experiments.report import write_report
+
+    _, _, arms = make_arms("icp-convergence", {}, {"registration_frames": [1, 5]}, tiny=True)
+    rows, keys = [], {a["label"]: [] for a in arms}
+    for i in range(6):
+        for a, rmse, trans in ((arms[0], 1.0 + i, 0.5), (arms[1], 0.5 + i, 0.5 + 0.1 * (i % 2))):
+            key = f"{a['label']}/pose-{i:03d}"
+            keys[a["label"]].append(key)
+            rows.append(_icp_row(key, 2300 + i, a["arm"], rmse, trans))
+    (tmp_path / RESULTS).write_text("".join(json.dumps(r) + "\n" for r in rows))
+    write_report(tmp_path, "icp-convergence", [k for a in arms for k in keys[a["label"]]],
+                 arms=[{**a, "keys": keys[a["label"]]} for a in arms])
+    report = (tmp_path / "report.md").read_text()
+
+    def cells(metric):
+        line = next(x for x in report.splitlines() if x.startswith(f"| {metric} | `registration_frames=5` |"))
+        return [c.strip() for c in line.strip("|").split("|")]
+
+    c = cells("final ICP residual (mm)")  # every pair 0.5 mm lower
+    assert c[2:] == ["6", "3.500 ± 1.871", "3.000 ± 1.871", "-0.500 ± 0.000", "0 / 6", f"{2 / 2 ** 6:.3f}"]
+    c = cells("true translation error (mm)")  # 3 pairs equal (left out by the rank test), 3 higher
+    assert c[6] == "3 / 0" and float(c[7]) == pytest.approx(2 / 2 ** 3, abs=1e-3)
+    assert cells("true rotation error (deg)")[7] == "—"  # every difference 0
+    for k in (0, 1):
+        sub = (tmp_path / "arms" / f"arm-{k}" / "report.md").read_text()
+        assert "6 of 6 episodes finished" in sub and f"`{arms[k]['label']}`" in sub
+        assert (tmp_path / "arms" / f"arm-{k}" / "icp_convergence.png").exists()
+    assert (tmp_path / "ablation.png").exists()

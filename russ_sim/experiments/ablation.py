@@ -174,8 +174,9 @@ def make_arms(experiment: str, settings: Mapping | None, grid: Mapping[str, Sequ
     settings = dict(settings or {})
     grid = {k: list(v) if isinstance(v, (list, tuple)) else v for k, v in (grid or {}).items()}
     for key, values in grid.items():
-        if not isinstance(values, list) or not values:
-            raise ConfigError(f"--grid {key}: needs a non-empty list of values, got {values!r}", key)
+        if not isinstance(values, list) or len(values) < 2:
+            raise ConfigError(f"--grid {key}: needs two or more values (V1,V2,...), got {values!r}; "
+                              f"one value for every episode is --set {key}=VALUE", key)
         if key in settings:
             raise ConfigError(f"{key} is in both --set and --grid: give it once", key)
     base = _resolve(experiment, settings, tiny)
