@@ -297,9 +297,8 @@ def _ablation(experiment: str, arms: list[dict], done: dict[str, dict], out: Pat
     for a in arms:
         vals = {}
         for key in a["keys"]:
-            if key in done:
-                base = key.split("/", 1)[1]
-                vals[base] = metrics(done[key]["result"])
+            if key in done:  # ARM/KEY: the episode's own key pairs it across the arms
+                vals[key[len(a["label"]) + 1:]] = metrics(done[key]["result"])
         per_arm.append(vals)
     ref = arms[0]
     lines = ["## Paired comparison", "",
