@@ -262,7 +262,8 @@ def _motion_metrics(r: dict) -> dict:
 
 def _stitch_metrics(r: dict) -> dict:
     return {**{f"junction gap, {m} (mm)": r["stitch_gap_mm"][m] for m in ("none", "registration", "fine")},
-            "centerline error (mm)": r["centerline_error_mm"]}
+            "centerline error (mm)": r["centerline_error_mm"], "moves detected": r["moves_detected"],
+            "false stops": r["false_stops"], "sweep complete": float(r["sweep_complete"])}
 
 
 METRICS = {"segmentation": _seg_metrics, "icp-convergence": _icp_metrics, "icp-crop": _crop_metrics,
