@@ -342,12 +342,15 @@ def test_ray_runs_at_most_workers_tasks_at_once():
 
     def timed(experiment, spec, tiny):
         t0 = time.monotonic()  # CLOCK_MONOTONIC: one clock for every process of the machine
-        time.sleep(0.5)
+        time.sleep(1.5)
         return {"key": spec["key"], "start": t0, "end": time.monotonic()}
 
     specs = [{"key": f"k{i}"} for i in range(4)]
     ray.init(num_cpus=2, include_dashboard=False, log_to_driver=False)
     try:
+        # two Ray workers up before timing: on a loaded machine the second one may take
+        # longer to start than the tasks take to run, and nothing would overlap
+        list(_ray_map("timing", specs[:2], False, 2, "local", fn=timed))
         overlaps = {}
         for w in (1, 2):
             rows = sorted(_ray_map("timing", specs, False, w, "local", fn=timed), key=lambda r: r["start"])
