@@ -1,6 +1,8 @@
 """Registration against ground truth: known transforms, rendered frames of the twin,
 hand–eye against the true camera pose, re-registration over seeded moves, ArUco e_mc."""
 
+from pathlib import Path
+
 import numpy as np
 import pytest
 from russ_sim.experiments import rig as rx
@@ -310,19 +312,26 @@ def test_handeye_repeats_exactly(handeye):
     assert all(np.array_equal(pts[0], p) for p in pts) and np.allclose(pts[0][:, 2], 1.2, atol=1e-6)
 
 
+def _moved_view_clouds() -> tuple[np.ndarray, np.ndarray]:
+    """A camera-facing part of one skin template and a second template moved by a known T
+    (with 0.3 mm noise): the pair the repeatability test registers here and in a subprocess."""
+    a = skin_template(n_points=4000, seed=1)
+    view = np.array([0.5, 0.0, 0.85]) / np.linalg.norm([0.5, 0.0, 0.85])
+    src = a.points[a.normals @ view > 0.2]
+    T = make_transform(Rotation.from_euler("zx", [65.0, 4.0], degrees=True).as_matrix(), np.array([0.05, -0.03, 0.01]))
+    b = skin_template(n_points=4000, seed=2).points
+    return src, apply(T, b) + np.random.default_rng(0).normal(0, 0.0003, b.shape)
+
+
+# the subprocess imports the helper above from this file (argv: tests dir, Open3D threads)
 _REGISTER_HASH = """
-import hashlib, sys, numpy as np, open3d as o3d
-from scipy.spatial.transform import Rotation
-from russ_sim.registration import register_clouds, skin_template
-from russ_sim.transforms import apply, make_transform
-o3d.utility.set_max_threads(int(sys.argv[1]))
-a = skin_template(n_points=4000, seed=1)
-view = np.array([0.5, 0.0, 0.85]) / np.linalg.norm([0.5, 0.0, 0.85])
-src = a.points[a.normals @ view > 0.2]
-T = make_transform(Rotation.from_euler("zx", [65.0, 4.0], degrees=True).as_matrix(), np.array([0.05, -0.03, 0.01]))
-b = skin_template(n_points=4000, seed=2).points
-tgt = apply(T, b) + np.random.default_rng(0).normal(0, 0.0003, b.shape)
-print(hashlib.sha256(register_clouds(src, tgt).T_target_source.tobytes()).hexdigest())
+import hashlib, sys
+import open3d as o3d
+sys.path.insert(0, sys.argv[1])
+from test_registration import _moved_view_clouds
+from russ_sim.registration import register_clouds
+o3d.utility.set_max_threads(int(sys.argv[2]))
+print(hashlib.sha256(register_clouds(*_moved_view_clouds()).T_target_source.tobytes()).hexdigest())
 """
 
 
@@ -333,12 +342,7 @@ def test_register_clouds_is_bit_identical_across_calls_processes_and_threads():
 
     import open3d as o3d
 
-    a = skin_template(n_points=4000, seed=1)
-    view = np.array([0.5, 0.0, 0.85]) / np.linalg.norm([0.5, 0.0, 0.85])
-    src = a.points[a.normals @ view > 0.2]
-    T = make_transform(Rotation.from_euler("zx", [65.0, 4.0], degrees=True).as_matrix(), np.array([0.05, -0.03, 0.01]))
-    b = skin_template(n_points=4000, seed=2).points
-    tgt = apply(T, b) + np.random.default_rng(0).normal(0, 0.0003, b.shape)
+    src, tgt = _moved_view_clouds()
     first = register_clouds(src, tgt).T_target_source
     assert np.array_equal(first, register_clouds(src, tgt).T_target_source)
     here = hashlib.sha256(first.tobytes()).hexdigest()
@@ -348,7 +352,8 @@ def test_register_clouds_is_bit_identical_across_calls_processes_and_threads():
         assert np.array_equal(first, register_clouds(src, tgt).T_target_source), "1 thread gave another T"
     finally:
         o3d.utility.set_max_threads(threads)
-    out = subprocess.run([sys.executable, "-c", _REGISTER_HASH, "2"], capture_output=True, text=True,
+    tests_dir = str(Path(__file__).parent)
+    out = subprocess.run([sys.executable, "-c", _REGISTER_HASH, tests_dir, "2"], capture_output=True, text=True,
                          check=True, timeout=120).stdout.split()
     assert out[-1] == here, "another process (2 threads) gave another T"
 
