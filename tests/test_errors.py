@@ -347,6 +347,48 @@ def test_torque_sensor_offsets_and_noise_reach_the_wrench_estimate():
     np.testing.assert_array_equal(noisy, again)  # same seed, same draws
 
 
+def test_the_wrench_estimate_maps_torques_with_the_robots_own_jacobian():
+    """With encoder offsets the robot's Jacobian and probe rotation are those of the angles
+    it reads: the free-air estimate of the torque offsets is (J_bᵀ)⁺ of them in the believed
+    probe frame (J_b computed here on a fresh MjData at the read angles), not the true one."""
+    import mujoco
+
+    from russ_sim.envs.scan_env import ScanEnv
+    from russ_sim.sensors.errors import joint_offsets
+    from russ_sim.transforms import quat_to_rotvec
+
+    env = ScanEnv(task="static_scan", moves=0, start_parked=False, observe_rgb=False, observe_depth=False,
+                  observe_bmode=False, still_every_s=0.0, torque_offset_nm=0.3, torque_noise_nm=0.0,
+                  joint_offset_deg=2.0, device_seed=5)
+    obs, _ = env.reset(seed=3)
+    p = obs["probe_pose"]
+    action = np.concatenate([p[:3], quat_to_rotvec(p[3:]), [0.0]])
+    out = []
+    for k in range(150):
+        obs, *_ = env.step(action)
+        if k >= 50:
+            out.append(obs["wrench"][:3].copy())
+    dof, site = env.loop.index.dof, env._probe_site
+    offset = env.loop.torque_sensor_error.offset
+    b = mujoco.MjData(env.model)
+    b.qpos[:] = env.data.qpos
+    b.qpos[env._joint_qpos] += joint_offsets(env.config)
+    mujoco.mj_kinematics(env.model, b)
+    mujoco.mj_comPos(env.model, b)
+    jac = np.zeros((6, env.model.nv))
+    mujoco.mj_jacSite(env.model, b, jac[:3], jac[3:], site)
+
+    def felt(J, R):
+        return R.T @ (np.linalg.pinv(J[:, dof].T) @ (-offset))[:3]
+
+    believed = felt(jac, b.site_xmat[site].reshape(3, 3))
+    true = felt(env.loop._dyn.jac, env.data.site_xmat[site].reshape(3, 3))
+    env.close()
+    mean = np.mean(out, axis=0)
+    np.testing.assert_allclose(mean, believed, atol=0.01)
+    assert np.linalg.norm(true - believed) > 0.03 and np.linalg.norm(mean - true) > 0.03
+
+
 def test_rgb_extrinsic_error_moves_the_colour_by_its_homography():
     """Colour-to-depth extrinsic error: the colour image lands on the depth pixels rotated by
     the device's δR, i.e. warped by K·δR·K⁻¹; the depth image is untouched. Checked on the

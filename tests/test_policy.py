@@ -87,6 +87,37 @@ def test_episode_with_a_random_move(seed, case, monkeypatch):
 
 
 @pytest.mark.slow
+@pytest.mark.parametrize("case", [1, 2])
+def test_a_move_during_the_descent_stops_and_the_sweep_starts_on_the_moved_arm(case):
+    """The arm moves while the probe lands, before any frame is taken: Eq. 6 watches the
+    descent too, so the robot stops, re-registers and starts the sweep at the path's start
+    carried by T_mc, the same place of the arm (true poses, phantom frame)."""
+    cfg = _config(case, sweep_length_m=0.03, move_window_s=(6.95, 7.0), episode_s=40.0)
+    res = run_episode(seed=case - 1, config=cfg, progress=False, record=False)
+    s, log = res.summary, res.log
+    stops = [e for e in s["events"] if e["kind"] == "motion_detected"]
+    scans = [e["t"] for e in s["events"] if e["kind"] == "scan"]
+    assert len(stops) == 1 and stops[0]["phase"] == "descend" and stops[0]["t"] < scans[0], s["events"]
+    assert s["moves_detected"] == 1 and s["resumed"] == [True] and s["sweep_complete"], s["events"]
+    assert s["e_mc_true_mm"][0] < 10.0 and s["coverage"] >= 0.9
+    moving = log["time"][log["moving"]]
+    assert all(f.time > moving[-1] for f in res.policy.frames), "no frame of the moving arm is kept"
+
+    def in_phantom(p, t, direction=False):
+        pose = log["phantom"][int(np.argmin(np.abs(log["time"] - t)))]
+        return quat_to_mat(pose[3:]).T @ (p if direction else p - pose[:3])
+
+    # the path's start as planned before the move (the plan carried back by T_mc), and the
+    # first frame, both on the arm; compared across the skin (the probe presses in along n)
+    T_mc, tr = res.policy.T_mc_list[0], res.policy.trajectory
+    start = T_mc[:3, :3].T @ (tr.positions[0] - T_mc[:3, 3])
+    n = in_phantom(T_mc[:3, :3].T @ tr.normals[0], 0.0, direction=True)
+    first = res.policy.frames[0]
+    d = in_phantom(first.T_base_probe[:3, 3], first.time) - in_phantom(start, 0.0)
+    assert np.linalg.norm(d - (d @ n) * n) < 0.002, d
+
+
+@pytest.mark.slow
 def test_confidence_correction_keeps_the_vessel_in_view():
     """Ablation (paper Fig. 10): a plan tilted 22° in-plane lifts one edge of the probe; the
     Eq. 4–5 correction turns it back, so the vessel is fully in view for longer."""

@@ -85,6 +85,9 @@ class ControlLoop:
         # Optional callable(tau) adding the joint torque sensors' error to their (7,) readings
         # in place (sensors/errors.py TorqueSensorError), before each wrench estimate reads them.
         self.torque_sensor_error = None
+        # Optional callable(data) -> (probe Jacobian, probe rotation) of the robot's own
+        # kinematics model, which its wrench estimate maps the joint torques with (None: the true ones).
+        self.wrench_kinematics = None
         ts = self.index.torque_sensor_adr
         self._tau = slice(int(ts[0]), int(ts[0]) + 7) if np.all(np.diff(ts) == 1) else None
         self.reset()
@@ -127,7 +130,7 @@ class ControlLoop:
                 mujoco.mj_forward(m, d)
                 dyn.update(m, d, idx)
                 self._read_torque_sensors(d)
-                est = estimate_wrench(m, d, idx, self.est_state, self.control_dt, dyn=dyn)
+                est = estimate_wrench(m, d, idx, self.est_state, self.control_dt, dyn=dyn, kinematics=self.wrench_kinematics)
             else:
                 est = self.last.wrench  # dyn already holds this state (updated after the last step)
             if not braking:
@@ -157,7 +160,7 @@ class ControlLoop:
             # After mj_step, data's kinematics are those the next law update reads: share them.
             dyn.update(m, d, idx)
             self._read_torque_sensors(d)
-            est = estimate_wrench(m, d, idx, est.state, self.control_dt, dyn=dyn)
+            est = estimate_wrench(m, d, idx, est.state, self.control_dt, dyn=dyn, kinematics=self.wrench_kinematics)
             self.est_state = est.state
             self.last = LoopStep(out, est)
         return self.last

@@ -51,6 +51,7 @@ def estimate_wrench(
     dt: float,
     cutoff_hz: float = 30.0,
     dyn: Dynamics | None = None,
+    kinematics=None,
 ) -> WrenchEstimate:
     """One update of the estimator, `dt` (s) after the previous one.
 
@@ -58,6 +59,8 @@ def estimate_wrench(
     after `mj_step`, the mass matrix, bias forces, sensors and Jacobian in `data` belong
     to the start of the last physics step and qvel to its end (≤ 1 ms apart).
     dyn: `Dynamics` already updated to this state, when the caller has it.
+    kinematics: callable(data) -> ((6, nv) probe Jacobian, (3, 3) probe rotation) of the
+    robot's own model (sensors/errors.py RobotKinematics.site_jacobian); None: MuJoCo's true ones.
     """
     if not dt > 0:
         raise ValueError(f"dt must be > 0 s, got {dt!r}")
@@ -66,13 +69,17 @@ def estimate_wrench(
     d0 = int(index.dof[0])
     qd = data.qvel[d0:d0 + 7].copy()
     first = state.qvel_prev is None
+    if kinematics is None:
+        jac, R = dyn.jac, data.site_xmat[index.site].reshape(3, 3)
+    else:
+        jac, R = kinematics(data)
     tau_ext = np.empty(7)
     wrench_probe = np.empty(6)
     wrench_kernel(
         dyn.M, d0, qd, qd if first else state.qvel_prev, dt, data.qfrc_bias, model.dof_damping,
         data.sensordata, index.torque_sensor_adr, _ZERO7 if first else state.tau_ext,
         1.0 if first else 1.0 - math.exp(-2 * math.pi * cutoff_hz * dt),
-        dyn.jac, data.site_xmat[index.site].reshape(3, 3), tau_ext, wrench_probe,
+        jac, R, tau_ext, wrench_probe,
     )
     return WrenchEstimate(wrench_probe, tau_ext, WrenchEstimatorState(qd, tau_ext))
 

@@ -112,6 +112,9 @@ class ScanEnv(gym.Env):
         kin = RobotKinematics(self.model, joint_offsets(c), link_errors(c))
         self._joint_offsets = kin.joint_offsets
         self._believed = None if kin.exact else kin
+        if self._believed is not None:  # its wrench estimate maps the torques with its own Jacobian
+            site = self._probe_site
+            self.loop.wrench_kinematics = lambda d: kin.site_jacobian(d, site)
         self._needs_reset = True
         self._moves: list[PhantomMove] = []
         self._initial = PlanarPose(0.0, 0.0, 0.0)

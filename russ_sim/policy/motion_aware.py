@@ -31,6 +31,10 @@ CONTACT_N = 1.0  # estimated force above which the probe is on the skin
 SETTLE_S = 0.3  # the force must stay near the target this long before the scan moves
 SETTLE_TOL_N = 0.5  # |F − F_d| counted as settled (junction frames must be steady, not the landing transient)
 SETTLE_MAX_S = 3.0  # start anyway after this long in contact (logged)
+# The settle test reads the force estimate low-passed over this time constant (ours): the
+# joint-torque sensors' noise (error_profile "realistic": 0.3 N per reading at the probe)
+# would otherwise leave the ±SETTLE_TOL_N window every few readings and the scan never start.
+FORCE_FILTER_S = 0.1
 STILL_S = 1.0  # the arm must look still for this long before re-registration
 # Longest wait for a still arm (ours): past it the arm is re-registered as it is, and the
 # e_mc check (Eq. 7) decides whether the sweep may resume; a monitor that never settles
@@ -194,6 +198,7 @@ class MotionAwarePolicy:
         self._last_conf_t = -1e9
         self._phase_t = 0.0
         self._contact_since = self._settled_since = None
+        self._force_filtered = None
         self._still_since = None
         self._last_frame_pos = None
         self.planned_length = 0.0
@@ -222,6 +227,7 @@ class MotionAwarePolicy:
         self.phase = phase
         self._phase_t = t
         self._contact_since = self._settled_since = None  # the descent's settling clocks
+        self._force_filtered = None
         self._depths = []
         self._recaptures = 0  # re-registration attempts of this phase
         if phase is Phase.DESCEND:
@@ -371,16 +377,30 @@ class MotionAwarePolicy:
             if arrived:
                 self._enter(SEGMENT_NEXT[ph], t)
         elif ph is Phase.DESCEND:
-            if self._new_camera_frame(t):  # prime Eq. 6's history before the scan starts
-                arm, robot = self._arm_masks(obs, info)
-                (self._trigger_global if self._whole_mask_only else self.trigger).update_masks(np.asarray(arm, bool), robot)
             p0, R0 = self._start_pose()
+            if self._new_camera_frame(t):  # Eq. 6 watches the descent too (and primes the scan's history)
+                arm, robot = self._arm_masks(obs, info)
+                trigger = self._trigger_global if self._whole_mask_only else self.trigger
+                check = trigger.update_masks(np.asarray(arm, bool), robot)
+                if check.triggered:
+                    # the arm moved before the scan began: stop, re-register, and start this
+                    # sweep from the same pose carried by T_mc (no frame of it was taken)
+                    self._break_s = self.s
+                    self._break_pose = make_transform(R0, p0)
+                    self.log(t, "motion_detected", dice=float(check.dice), s=self.s, break_s=self.s,
+                             phase="descend")
+                    self._target = (p_now.copy(), R_now.copy(), 0.0)
+                    self._enter(Phase.STOPPED, t)
+                    return np.concatenate([p_now, mat_to_rotvec(R_now), [0.0]])
             self._target = (p0, R0, c.scan_force_n)
+            a = min(1.0, self.dt / FORCE_FILTER_S)
+            self._force_filtered = force_est if self._force_filtered is None else (
+                self._force_filtered + a * (force_est - self._force_filtered))
             if force_est <= CONTACT_N:
                 self._contact_since = None
             elif self._contact_since is None:
                 self._contact_since = t
-            if abs(force_est - c.scan_force_n) > SETTLE_TOL_N:
+            if abs(self._force_filtered - c.scan_force_n) > SETTLE_TOL_N:
                 self._settled_since = None
             elif self._settled_since is None:
                 self._settled_since = t
@@ -388,7 +408,7 @@ class MotionAwarePolicy:
             overdue = self._contact_since is not None and t - self._contact_since >= SETTLE_MAX_S
             if settled or overdue:
                 if not settled:
-                    self.log(t, "unsettled_start", force_n=float(force_est))
+                    self.log(t, "unsettled_start", force_n=float(self._force_filtered))
                 self._enter(Phase.SCAN, t, s=self.s, sweep=self.sweep)
                 self._scan_t0 = t
                 self._s0 = self.s

@@ -186,6 +186,22 @@ class RobotKinematics:
         self._mj.mj_kinematics(self.model, b)
         return b.site_xpos[site].copy(), b.site_xmat[site].reshape(3, 3).copy()
 
+    def site_jacobian(self, data, site: int) -> tuple[np.ndarray, np.ndarray]:
+        """((6, nv) Jacobian [linear; angular] of `site` in {b}, its rotation) as the robot
+        computes them at `data`'s true state: what its wrench estimate maps joint torques with."""
+        if self.exact:
+            jac = np.zeros((6, self.model.nv))
+            self._mj.mj_jacSite(self.model, data, jac[:3], jac[3:], site)
+            return jac, data.site_xmat[site].reshape(3, 3).copy()
+        b = self.data
+        b.qpos[:] = data.qpos
+        b.qpos[self._qadr] = self.read_angles(data.qpos)
+        self._mj.mj_kinematics(self.model, b)
+        self._mj.mj_comPos(self.model, b)
+        jac = np.zeros((6, self.model.nv))
+        self._mj.mj_jacSite(self.model, b, jac[:3], jac[3:], site)
+        return jac, b.site_xmat[site].reshape(3, 3).copy()
+
 
 class TorqueSensorError:
     """What the joint torque sensors add to the true torque: a fixed offset per joint (drawn per
