@@ -4,6 +4,7 @@
     russ-sim press-slide [--seed S]       twin-core check: press and slide the probe on the phantom
     russ-sim sweep EXPERIMENT --episodes N --workers W --out DIR [--ray ADDRESS]   a paper experiment
         [--set KEY=VALUE ...] [--grid KEY=V1,V2 ...]   settings of every episode; ablation arms, same seeds
+        [--arm KEY=VALUE ...]             one-at-a-time arms beside the reference (e.g. an error budget)
     russ-sim bench --out FILE.json        component timings (ms, median) with machine and settings
     russ-sim train-seg --variant arm|forearm [--out FILE]   train the arm UNet-VGG16 on renders
     russ-sim train-bmode [--out FILE]     train the B-mode vessel U-Net on rendered sweeps
@@ -282,7 +283,7 @@ def cmd_sweep(args: argparse.Namespace) -> int:
     """One of the paper's experiments over many episodes, resumable, with a report."""
     from russ_sim.config import RULES, TaskConfig
     from russ_sim.experiments import EXPERIMENTS, run_sweep
-    from russ_sim.experiments.ablation import label_value, make_arms, parse_grid, parse_set
+    from russ_sim.experiments.ablation import label_value, make_arms, parse_grid, parse_set, parse_vary
     from russ_sim.experiments.paper import ABLATION_SWITCHES, own_settings
 
     if args.list:
@@ -303,11 +304,12 @@ def cmd_sweep(args: argparse.Namespace) -> int:
     if args.experiment is None:
         raise SystemExit(f"russ-sim sweep: name an experiment: {', '.join(EXPERIMENTS)}")
     out = Path(args.out) if args.out else Path("runs") / f"sweep_{args.experiment}"
-    settings = grid = None
+    settings = grid = vary = None
     if args.experiment in EXPERIMENTS:  # an unknown name is run_sweep's error, with the valid ones
         try:  # parsed before anything is written; run_sweep validates the arms
             settings, grid = parse_set(args.experiment, args.set), parse_grid(args.experiment, args.grid)
-            make_arms(args.experiment, settings, grid, args.tiny)
+            vary = parse_vary(args.experiment, args.arm)
+            make_arms(args.experiment, settings, grid, args.tiny, vary)
         except ValueError as exc:
             raise SystemExit(f"russ-sim sweep: {exc}") from None
         try:
@@ -322,7 +324,7 @@ def cmd_sweep(args: argparse.Namespace) -> int:
 
     try:
         r = run_sweep(args.experiment, out, args.episodes, args.workers, args.ray, args.tiny, on_row=progress,
-                      settings=settings, grid=grid)
+                      settings=settings, grid=grid, vary=vary)
     except ValueError as exc:
         raise SystemExit(f"russ-sim sweep: {exc}") from None
     arms = f" over {r['arms']} arms" if r["arms"] > 1 else ""
@@ -364,6 +366,9 @@ def main(argv: list[str] | None = None) -> int:
     sw.add_argument("--grid", action="append", metavar="KEY=V1,V2",
                     help="ablation arms: one per value (repeatable: the cartesian product), every arm on the same seeds; "
                          "the report compares the arms paired by seed")
+    sw.add_argument("--arm", action="append", metavar="KEY=VALUE",
+                    help="one-at-a-time ablation: a reference arm (the --set settings) and one arm per --arm that "
+                         "differs from it in this setting alone (repeatable; not with --grid), every arm on the same seeds")
     sw.add_argument("--list", action="store_true", help="list the experiments and the ablation switches")
     sw.set_defaults(func=cmd_sweep)
     bn = sub.add_parser("bench", help="component timings (ms, median) with the machine and settings, as JSON")

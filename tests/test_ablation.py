@@ -6,7 +6,7 @@ import pytest
 
 from russ_sim.config import FIELD_NAMES, RULES, ConfigError, TaskConfig
 from russ_sim.experiments import read_results, run_sweep
-from russ_sim.experiments.ablation import make_arms, parse_grid, parse_set, split_values
+from russ_sim.experiments.ablation import make_arms, parse_grid, parse_set, parse_vary, split_values
 from russ_sim.experiments.paper import ABLATION_SWITCHES
 from russ_sim.experiments.report import paired
 from russ_sim.experiments.sweep import MANIFEST, RESULTS, _check_manifest
@@ -60,6 +60,36 @@ def test_grid_values_are_parsed_by_the_settings_layer():
     assert first["settings"] == {"registration_frames": 3, **first["arm"]}
     assert make_arms("segmentation", {"images": 3}, None, tiny=True)[2] == [
         {"label": "", "arm": {}, "settings": {"images": 3}}]
+
+
+def test_one_at_a_time_arms_differ_from_the_reference_in_one_setting():
+    vary = parse_vary("motion", ["depth_bias_mm=0", "rgb_extrinsic_deg=0", "depth_incidence=false", "depth_bias_mm=6"])
+    settings, grid, arms = make_arms("motion", {"error_profile": "realistic"}, None, tiny=True, vary=vary)
+    assert settings == {"error_profile": "realistic"} and grid == {}
+    assert [a["label"] for a in arms] == ["", "depth_bias_mm=0.0", "rgb_extrinsic_deg=0.0", "depth_incidence=false",
+                                          "depth_bias_mm=6.0"]
+    assert arms[0]["settings"] == settings and arms[0]["arm"] == {}
+    assert arms[3]["settings"] == {"error_profile": "realistic", "depth_incidence": False}
+    # an arm may override a --set value; it must differ from the reference
+    _, _, arms = make_arms("motion", {"dice_threshold": 0.95}, None, tiny=True, vary=[{"dice_threshold": 0.9}])
+    assert arms[1]["settings"] == {"dice_threshold": 0.9}
+
+
+@pytest.mark.parametrize("sets, grid, vary, match", [
+    ([], ["dice_threshold=0.9,0.95"], ["mask_backend=threshold"], r"--grid and --arm make arms in two ways"),
+    (["dice_threshold=0.9"], [], ["dice_threshold=0.9"], r"--arm dice_threshold=0.9 is the reference arm's own value"),
+    ([], [], ["mask_backend=learned"], r"--arm mask_backend=learned is the reference arm's own value"),
+    ([], [], ["dice_threshold=0.9", "dice_threshold=0.90"], r"--arm dice_threshold=0.9 given twice"),
+    ([], [], ["dice_threshold=2"], r"^dice_threshold=2.0 is not valid: must be in \(0, 1\)"),
+    ([], [], ["move_case=2"], r"^move_case is set per episode by the motion experiment"),
+    ([], [], ["dice_threshold"], r"--arm takes KEY=VALUE, got 'dice_threshold'"),
+])
+def test_bad_one_at_a_time_arms_fail_before_any_episode(tmp_path, sets, grid, vary, match):
+    out = tmp_path / "sweep"
+    with pytest.raises(ConfigError, match=match):
+        run_sweep("motion", out, episodes=1, workers=1, tiny=True, settings=parse_set("motion", sets),
+                  grid=parse_grid("motion", grid), vary=parse_vary("motion", vary))
+    assert not out.exists()
 
 
 @pytest.mark.parametrize("experiment, sets, grid, match", [
@@ -174,6 +204,32 @@ def test_two_arm_registration_ablation_end_to_end(tmp_path):
     assert again["ran"] == 0 and again["skipped"] == 4
     with pytest.raises(ValueError, match="holds a different sweep"):
         run_sweep("icp-convergence", out, episodes=2, workers=1, tiny=True, grid={"registration_frames": [1, 3]})
+
+
+@pytest.mark.slow
+def test_one_at_a_time_sweep_pairs_each_arm_with_the_reference(tmp_path):
+    out = tmp_path / "icp"
+    vary = [{"registration_frames": 1}]
+    r = run_sweep("icp-convergence", out, episodes=2, workers=1, tiny=True, settings={"registration_frames": 5},
+                  vary=vary)
+    assert r == {"ran": 4, "skipped": 0, "failed": 0, "report": out / "report.md", "arms": 2}
+    rows = read_results(out)
+    ref = {r["seed"]: r["result"]["rmse_mm"] for r in rows if r["arm"] == {}}
+    one = {r["seed"]: r["result"]["rmse_mm"] for r in rows if r["arm"] == {"registration_frames": 1}}
+    assert sorted(ref) == sorted(one) and len(ref) == 2
+    assert all(r["key"].startswith("registration_frames=1/") for r in rows if r["arm"])
+    assert all(one[s] > ref[s] for s in ref)  # one depth frame is noisier than five averaged
+    report = r["report"].read_text()
+    assert "| 0 (reference) | `reference (--set only)` | 2/2 |" in report
+    line = next(x for x in report.splitlines() if x.startswith("| final ICP residual (mm) | `registration_frames=1` |"))
+    assert line.split("|")[3].strip() == "2" and line.split("|")[7].strip() == "2 / 0"
+    assert run_sweep("icp-convergence", out, episodes=2, workers=1, tiny=True, settings={"registration_frames": 5},
+                     vary=vary)["skipped"] == 4
+    with pytest.raises(ValueError, match="holds a different sweep"):
+        run_sweep("icp-convergence", out, episodes=2, workers=1, tiny=True, settings={"registration_frames": 5},
+                  vary=[{"registration_frames": 3}])
+    with pytest.raises(ValueError, match="holds a different sweep"):
+        run_sweep("icp-convergence", out, episodes=2, workers=1, tiny=True, settings={"registration_frames": 5})
 
 
 @pytest.mark.slow

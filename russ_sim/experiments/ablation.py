@@ -1,5 +1,7 @@
-"""Ablation arms of a sweep: `--set KEY=VALUE` (every episode) and `--grid KEY=V1,V2,...`
-(one arm per combination of the grid's values, every arm on the same seeds).
+"""Ablation arms of a sweep: `--set KEY=VALUE` (every episode), `--grid KEY=V1,V2,...`
+(one arm per combination of the grid's values, every arm on the same seeds) and
+`--arm KEY=VALUE` (one-at-a-time: a reference arm of the `--set` settings, and one arm per
+`--arm` that differs from it in that one setting, e.g. an error budget).
 
 Values go through the task settings layer (russ_sim.config): the text is read as YAML by
 `parse_setting`, and each arm's settings build the TaskConfig of every kind of episode the
@@ -113,6 +115,15 @@ def parse_grid(experiment: str, items: Iterable[str]) -> dict:
     return out
 
 
+def parse_vary(experiment: str, items: Iterable[str]) -> list[dict]:
+    """`--arm KEY=VALUE` items → [{key: value}], one per item, in order."""
+    out: list[dict] = []
+    for item in items or ():
+        key, text = _split_key(item, "--arm")
+        out.append({key: _parse_item(experiment, key, text)})
+    return out
+
+
 def _jsonable(v: Any) -> Any:
     return json.loads(json.dumps(v))
 
@@ -168,13 +179,19 @@ def arm_label(arm: Mapping) -> str:
 
 
 def make_arms(experiment: str, settings: Mapping | None, grid: Mapping[str, Sequence] | None,
-              tiny: bool) -> tuple[dict, dict, list[dict]]:
-    """Validate --set and --grid for `experiment`; returns (settings, grid, arms), values as
-    validated (JSON types), arms in grid order: {"label", "arm" (the grid values), "settings"
-    (--set and the arm's values)}. No grid: one arm with label ''."""
+              tiny: bool, vary: Sequence[Mapping] | None = None) -> tuple[dict, dict, list[dict]]:
+    """Validate --set and --grid (or --arm: `vary`) for `experiment`; returns (settings, grid,
+    arms), values as validated (JSON types), arms in grid order: {"label", "arm" (the grid
+    values), "settings" (--set and the arm's values)}. No grid: one arm with label ''. With
+    `vary`, the first arm is the reference (label '', the --set settings alone) and each item
+    of `vary` one more arm."""
     if experiment not in EXPERIMENTS:
         raise ValueError(f"unknown experiment {experiment!r}; valid: {', '.join(EXPERIMENTS)}")
     settings = dict(settings or {})
+    if vary:
+        if grid:
+            raise ConfigError("--grid and --arm make arms in two ways: give one of them", next(iter(grid)))
+        return _one_at_a_time(experiment, settings, vary, tiny)
     grid = {k: list(v) if isinstance(v, (list, tuple)) else v for k, v in (grid or {}).items()}
     for key, values in grid.items():
         if not isinstance(values, list) or len(values) < 2:
@@ -195,3 +212,31 @@ def make_arms(experiment: str, settings: Mapping | None, grid: Mapping[str, Sequ
         arm = dict(zip(resolved_grid, combo))
         arms.append({"label": arm_label(arm), "arm": arm, "settings": _resolve(experiment, {**settings, **arm}, tiny)})
     return base, resolved_grid, arms
+
+
+def _one_at_a_time(experiment: str, settings: dict, vary: Sequence[Mapping], tiny: bool) -> tuple[dict, dict, list[dict]]:
+    base = _resolve(experiment, settings, tiny)
+    arms = [{"label": "", "arm": {}, "settings": base}]
+    for item in vary:
+        if len(item) != 1:
+            raise ConfigError(f"--arm takes one KEY=VALUE, got {dict(item)!r}")
+        (key, value), = item.items()
+        both = {**settings, key: value}
+        v = _resolve(experiment, both, tiny)[key]
+        if v == (base[key] if key in base else _reference_value(experiment, settings, key, tiny)):
+            raise ConfigError(f"--arm {key}={label_value(v)} is the reference arm's own value: an arm must differ from it", key)
+        arm = {key: v}
+        if any(a["arm"] == arm for a in arms):
+            raise ConfigError(f"--arm {arm_label(arm)} given twice", key)
+        arms.append({"label": arm_label(arm), "arm": arm, "settings": _resolve(experiment, both, tiny)})
+    return base, {}, arms
+
+
+def _reference_value(experiment: str, settings: dict, key: str, tiny: bool) -> Any:
+    """`key`'s value in the reference arm when --set leaves it alone (None: not known here)."""
+    exp = EXPERIMENTS[experiment]
+    if exp.task is None:
+        return None
+    spec = exp.episodes(1, tiny)[0]
+    task, overrides, _ = exp.task({**spec, "settings": dict(settings)}, tiny)
+    return _jsonable(getattr(load_task(task, **overrides), key))

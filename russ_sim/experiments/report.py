@@ -292,6 +292,11 @@ def paired(ref: dict[str, dict], other: dict[str, dict]) -> dict[str, dict]:
     return out
 
 
+def _arm_name(a: dict) -> str:
+    """An arm's label; the reference of a one-at-a-time sweep (--arm) has none."""
+    return a["label"] or "reference (--set only)"
+
+
 def _ablation(experiment: str, arms: list[dict], done: dict[str, dict], out: Path) -> list[str]:
     metrics = METRICS[experiment]
     per_arm = []
@@ -299,12 +304,12 @@ def _ablation(experiment: str, arms: list[dict], done: dict[str, dict], out: Pat
         vals = {}
         for key in a["keys"]:
             if key in done:  # ARM/KEY: the episode's own key pairs it across the arms
-                vals[key[len(a["label"]) + 1:]] = metrics(done[key]["result"])
+                vals[key[len(a["label"]) + 1:] if a["label"] else key] = metrics(done[key]["result"])
         per_arm.append(vals)
     ref = arms[0]
     lines = ["## Paired comparison", "",
              f"Every arm ran the same episodes (seeds); each arm is compared with the reference arm "
-             f"`{ref['label']}` on the episodes both finished: per-episode difference arm − reference, its "
+             f"`{_arm_name(ref)}` on the episodes both finished: per-episode difference arm − reference, its "
              "mean ± SD, in how many episodes the arm's value is higher / lower, and the two-sided Wilcoxon signed-rank "
              "test (scipy.stats.wilcoxon; exact for small samples without ties). A rank test, not the paired "
              "t-test: gaps, e_mc and in-view fractions are skewed or bounded and the arms have few episodes. "
@@ -316,7 +321,7 @@ def _ablation(experiment: str, arms: list[dict], done: dict[str, dict], out: Pat
         for name, x in paired(per_arm[0], vals).items():
             n = len(x["diff"])
             p = "—" if x["p"] is None else f"{x['p']:.3f}"
-            lines.append(f"| {name} | `{a['label']}` | {n} | {_ms(x['ref'], '.3f')} | {_ms(x['arm'], '.3f')} | "
+            lines.append(f"| {name} | `{_arm_name(a)}` | {n} | {_ms(x['ref'], '.3f')} | {_ms(x['arm'], '.3f')} | "
                          f"{_ms(x['diff'], '.3f')} | {int(np.sum(x['diff'] > 0))} / {int(np.sum(x['diff'] < 0))} | {p} |")
     names = list(dict.fromkeys(k for vals in per_arm for m in vals.values() for k in m))
     if names:
@@ -332,7 +337,7 @@ def _ablation(experiment: str, arms: list[dict], done: dict[str, dict], out: Pat
                 y = [float(v) if _finite(v) else np.nan for v in y]
                 ax.plot(x, y, "o-", lw=0.8, ms=3, alpha=0.7, label=ep)
             ax.set(xticks=x, title=name)
-            ax.set_xticklabels([a["label"] for a in arms], rotation=20, ha="right", fontsize=7)
+            ax.set_xticklabels([_arm_name(a) for a in arms], rotation=20, ha="right", fontsize=7)
             ax.title.set_fontsize(8)
         if len(episodes) <= 12:
             axes[0].legend(fontsize=6, title="episode", title_fontsize=6)
@@ -395,15 +400,15 @@ def write_report(out: Path, experiment: str, keys: list[str] | None = None, arms
     if not arms:
         return _section_report(out, experiment, rows, keys, failed, f"Sweep `{experiment}`", settings or {})
     lines = _header(experiment, rows, keys, failed, f"Ablation `{experiment}`, {len(arms)} arms") + _settings_line(settings or {})
-    lines += ["| arm | grid settings | episodes finished | its report |", "|---|---|---|---|"]
+    lines += ["| arm | arm settings | episodes finished | its report |", "|---|---|---|---|"]
     for k, a in enumerate(arms):
         sub = out / "arms" / f"arm-{k}"
         sub.mkdir(parents=True, exist_ok=True)
         arm_rows = [done[key] for key in a["keys"] if key in done]
         _section_report(sub, experiment, arm_rows, a["keys"], failed & set(a["keys"]),
-                        f"Arm `{a['label']}` of the ablation `{experiment}`", {**(settings or {}), **a["arm"]},
-                        "Settings of this arm's episodes (`--set` and its `--grid` values)")
-        lines.append(f"| {k}{' (reference)' if k == 0 else ''} | `{a['label']}` | {len(arm_rows)}/{len(a['keys'])} | "
+                        f"Arm `{_arm_name(a)}` of the ablation `{experiment}`", {**(settings or {}), **a["arm"]},
+                        "Settings of this arm's episodes (`--set` and its `--grid` or `--arm` values)")
+        lines.append(f"| {k}{' (reference)' if k == 0 else ''} | `{_arm_name(a)}` | {len(arm_rows)}/{len(a['keys'])} | "
                      f"[arms/arm-{k}/report.md](arms/arm-{k}/report.md) |")
     lines += [""] + _ablation(experiment, arms, done, out)
     if rows:

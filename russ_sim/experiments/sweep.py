@@ -7,11 +7,12 @@ without it, atomically). Failed episodes are recorded with their traceback, repo
 and retried by the next run. A line that parses but is not a results row (hand-edited,
 keys missing) is reported with its line number, moved to DIR/results.rejected.jsonl and its
 episode run again. DIR/sweep.json pins the experiment, its settings (--set) and its grid
-(--grid) so a resume cannot mix two different sweeps in one file.
+(--grid, or its one-at-a-time arms, --arm) so a resume cannot mix two different sweeps in one file.
 
 Ablations: `settings` apply to every episode, `grid` makes arms (the cartesian product of its
-values), each arm running the same episodes (seeds); a grid arm's episode keys are
-`ARM/KEY` and its rows carry `arm` (the grid values) and `settings` (all of them).
+values) or `vary` makes them one at a time (a reference and one arm per setting changed),
+each arm running the same episodes (seeds); an arm's episode keys are `ARM/KEY` (the
+reference's the plain key) and its rows carry `arm` (its values) and `settings` (all of them).
 
 Processes: pool workers end with their driver (parent-death signal and a parent-pid
 watch), and a SIGTERM to the driver stops the pool at once (finished episodes are on
@@ -182,17 +183,21 @@ def run_one(experiment: str, spec: dict, tiny: bool) -> dict:
 
 
 def _check_manifest(out: Path, experiment: str, tiny: bool, settings: dict | None = None,
-                    grid: dict | None = None) -> None:
+                    grid: dict | None = None, vary: list | None = None) -> None:
     path = out / MANIFEST
     want = {"experiment": experiment, "tiny": tiny, "settings": settings or {}, "grid": grid or {}}
+    if vary:
+        want["arms"] = vary
     if path.exists():
         have = json.loads(path.read_text())
         have.setdefault("settings", {})  # a manifest without these keys: no settings, no grid
         have.setdefault("grid", {})
+        if "arms" in have and "arms" not in want:
+            want["arms"] = []
         clash = {k: (have.get(k), v) for k, v in want.items() if have.get(k) != v}
         if clash:
             raise ValueError(f"{out} holds a different sweep ({', '.join(f'{k}: {a!r} there, {b!r} asked' for k, (a, b) in clash.items())}); "
-                             "use another --out or the same experiment, --tiny, --set and --grid")
+                             "use another --out or the same experiment, --tiny, --set, --grid and --arm")
         return
     write_text(path, json.dumps({**want, "version": _version(), "created": time.strftime("%Y-%m-%dT%H:%M:%S%z"),
                                     "python": platform.python_version(), "machine": platform.platform(),
@@ -328,10 +333,11 @@ def arm_specs(specs: list[dict], arms: list[dict]) -> list[dict]:
 
 def run_sweep(experiment: str, out: Path, episodes: int | None = None, workers: int = 2, ray_address: str | None = None,
               tiny: bool = False, on_row: Callable[[dict], None] | None = None, settings: dict | None = None,
-              grid: dict | None = None) -> dict:
+              grid: dict | None = None, vary: list | None = None) -> dict:
     """Run the episodes of `experiment` not yet in out/results.jsonl; then write the report.
     `settings`: {key: value} for every episode; `grid`: {key: [values]}, one arm per
-    combination (russ_sim.experiments.ablation; validated before anything is written).
+    combination; `vary`: [{key: value}], a reference arm and one arm per item, each differing
+    from it in that setting (russ_sim.experiments.ablation; validated before anything is written).
     Returns {"ran", "skipped", "failed", "report", "arms"}."""
     from russ_sim.experiments.ablation import make_arms
     from russ_sim.experiments.paper import EXPERIMENTS
@@ -345,12 +351,12 @@ def run_sweep(experiment: str, out: Path, episodes: int | None = None, workers: 
     n = exp.default_episodes if episodes is None else episodes
     if n < 1:
         raise ValueError(f"episodes must be >= 1, got {n}")
-    settings, grid, arms = make_arms(experiment, settings, grid, tiny)
+    settings, grid, arms = make_arms(experiment, settings, grid, tiny, vary)
     if ray_address:
         _check_reachable(ray_address)  # before any file is written
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
-    _check_manifest(out, experiment, tiny, settings, grid)
+    _check_manifest(out, experiment, tiny, settings, grid, [a["arm"] for a in arms[1:]] if vary else None)
     specs = arm_specs(exp.episodes(n, tiny), arms)
     done = finished(read_results(out, repair=True))
     todo = [s for s in specs if s["key"] not in done]
@@ -388,5 +394,5 @@ def run_sweep(experiment: str, out: Path, episodes: int | None = None, workers: 
                 signal.signal(signal.SIGTERM, signal.SIG_DFL)
     report = write_report(out, experiment, [s["key"] for s in specs],
                           arms=[{**a, "keys": [s["key"] for s in specs if s["arm"] == a["arm"]]} for a in arms]
-                          if grid else None, settings=settings)
+                          if len(arms) > 1 else None, settings=settings)
     return {"ran": len(todo), "skipped": skipped, "failed": len(failed), "report": report, "arms": len(arms)}
