@@ -272,7 +272,7 @@ def cmd_bench(args: argparse.Namespace) -> int:
     print(f"    {'total':<22} {b['total_cpu_s_per_sim_s']:6.3f}  -> real-time factor at most "
           f"{b['rtf_bound_one_core']:.2f}x on one core, {b['rtf_bound_all_cores']:.2f}x on {b['cores']} perfectly split")
     print(f"    {'total, realistic':<22} {b['total_cpu_s_per_sim_s_realistic']:6.3f}  "
-          f"({b['realistic_vs_ideal_cpu_ratio']:.3f}x the ideal profile: its cameras' device errors)")
+          f"({b['realistic_vs_ideal_cpu_ratio']:.3f}x the ideal profile: its cameras' and robot's device errors)")
     for k, v in b["after_loop_cpu_s_per_sim_s"].items():
         print(f"    after the loop: {k} {v:.3f} (batched; the volume and Eq. 9 are made after the scan)")
     print(f"  wrote {args.out}")

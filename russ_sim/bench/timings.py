@@ -23,6 +23,19 @@ def _median_ms(fn, repeats: int) -> float:
     return float(np.median(t) * 1e3)
 
 
+def _paired_ms(fa, fb, repeats: int) -> tuple[float, float]:
+    """Medians (ms) of two functions timed in alternation, so a change of the machine's load
+    during the measurement weighs on both alike (their ratio is what the budget uses)."""
+    fa(), fb()
+    ta, tb = [], []
+    for _ in range(repeats):
+        for fn, t in ((fa, ta), (fb, tb)):
+            t0 = time.perf_counter()
+            fn()
+            t.append(time.perf_counter() - t0)
+    return float(np.median(ta) * 1e3), float(np.median(tb) * 1e3)
+
+
 def component_timings(repeats: int = 10) -> dict:
     from russ_sim.episode import hand_eye
     from russ_sim.transforms import quat_to_rotvec
@@ -68,14 +81,17 @@ def component_timings(repeats: int = 10) -> dict:
     from russ_sim.sensors.errors import camera_errors
 
     real = RGBDCamera(m, CameraConfig(**camera_errors(load_task("static_scan", error_profile="realistic"))))
-    ideal_ms = _median_ms(lambda: env.camera.capture(d, np.random.default_rng(0)), repeats)  # interleaved: same phase
-    out["camera_rgbd_realistic_ms"] = _median_ms(lambda: real.capture(d, np.random.default_rng(0)), repeats)
+    ideal_ms, out["camera_rgbd_realistic_ms"] = _paired_ms(lambda: env.camera.capture(d, np.random.default_rng(0)),
+                                                           lambda: real.capture(d, np.random.default_rng(0)), repeats)
     real.close()
     out["camera_realistic_vs_ideal_ratio"] = out["camera_rgbd_realistic_ms"] / ideal_ms
     out["camera_still_1536x1152_ms"] = _median_ms(lambda: env.still_camera.capture(d, np.random.default_rng(0)), max(3, repeats // 3))
     real_still = RGBDCamera(m, CameraConfig(width=1536, height=1152,
                                             **camera_errors(load_task("static_scan", error_profile="realistic"))))
-    out["camera_still_realistic_ms"] = _median_ms(lambda: real_still.capture(d, np.random.default_rng(0)), max(3, repeats // 3))
+    still_ms, out["camera_still_realistic_ms"] = _paired_ms(
+        lambda: env.still_camera.capture(d, np.random.default_rng(0)),
+        lambda: real_still.capture(d, np.random.default_rng(0)), max(3, repeats // 3))
+    out["camera_still_realistic_vs_ideal_ratio"] = out["camera_still_realistic_ms"] / still_ms
     real_still.close()
     frame = env.camera.capture(d, np.random.default_rng(0))
     # B-mode with the probe on the arm (placed kinematically above the artery is enough for timing)
@@ -95,6 +111,24 @@ def component_timings(repeats: int = 10) -> dict:
 
     pressed = Target(on_skin, probe_down_quat(R), 5.0)
     out["control_step_in_contact_ms"] = _median_ms(lambda: env.loop.step(pressed, 1), repeats * 10)
+    # the same period with the realistic robot: torque-sensor errors, the wrench estimate on the
+    # robot's own Jacobian, and its own kinematics for the target and the reported pose
+    real_env = ScanEnv("static_scan", error_profile="realistic", observe_rgb=False, observe_depth=False,
+                       observe_bmode=False, still_every_s=0.0)
+    real_env.reset(seed=0)
+    approach(real_env.loop, on_skin, probe_down_quat(R), 5.0)
+
+    errors = (real_env.loop.torque_sensor_error, real_env.loop.wrench_kinematics)
+
+    def step(with_errors: bool):  # the same env and state, the robot's error model on or off
+        real_env.loop.torque_sensor_error, real_env.loop.wrench_kinematics = errors if with_errors else (None, None)
+        real_env.loop.step(real_env._true_target(pressed) if with_errors else pressed, 1)
+        real_env.probe_pose() if with_errors else real_env.true_probe_pose()
+
+    ideal_step_ms, out["control_step_in_contact_realistic_ms"] = _paired_ms(lambda: step(False), lambda: step(True),
+                                                                           repeats * 10)
+    out["control_realistic_vs_ideal_ratio"] = out["control_step_in_contact_realistic_ms"] / ideal_step_ms
+    real_env.close()
     bmode = env.ultrasound.render(d).image
     out["bmode_ms"] = _median_ms(lambda: env.ultrasound.render(d), repeats)
     out["confidence_fast_ms"] = _median_ms(lambda: confidence_map(bmode), max(3, repeats // 3))
@@ -174,10 +208,11 @@ def rate_budget(timings: dict, task: str = "motion_aware_scan") -> dict:
     }
     per_s = {k: v / 1e3 for k, v in per_s.items()}
     total = sum(per_s.values())
-    # the realistic error profile: its cameras instead of the ideal ones (the robot's joint
-    # offsets add one kinematics pass per control step, inside physics_and_control's noise)
-    real = dict(per_s, camera_rgbd=cam_hz * timings["camera_rgbd_realistic_ms"] / 1e3,
-                still_camera=(timings["camera_still_realistic_ms"] / c.still_every_s / 1e3) if c.still_every_s else 0.0)
+    # the realistic error profile: its cameras and its robot (own kinematics, torque sensors),
+    # each by its ratio to the ideal one timed in alternation with it
+    real = dict(per_s, camera_rgbd=per_s["camera_rgbd"] * timings["camera_realistic_vs_ideal_ratio"],
+                physics_and_control=per_s["physics_and_control"] * timings["control_realistic_vs_ideal_ratio"],
+                still_camera=per_s["still_camera"] * timings["camera_still_realistic_vs_ideal_ratio"])
     cores = os.cpu_count() or 1
     # not in the loop: the tracked frames' vessel masks, made after the scan (finish_frames)
     after = {"vessel_segmentation": c.scan_speed_m_s / FRAME_STEP_M * timings["vessel_segmentation_batched_ms"] / 1e3}
