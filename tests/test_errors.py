@@ -307,8 +307,8 @@ def test_link_errors_the_robot_model_holds():
     env.close()
 
 
-def _hold_wrench(**settings) -> np.ndarray:
-    """Wrench readings (N) of a probe held still in free air for 1.5 s (the last 1 s)."""
+def _held(**settings):
+    """(env, force readings (N)) of a probe held still in free air for 1.5 s (the last 1 s)."""
     from russ_sim.envs.scan_env import ScanEnv
     from russ_sim.transforms import quat_to_rotvec
 
@@ -322,12 +322,19 @@ def _hold_wrench(**settings) -> np.ndarray:
         obs, *_ = env.step(action)
         if k >= 50:
             out.append(obs["wrench"][:3].copy())
+    return env, np.array(out)
+
+
+def _hold_wrench(**settings) -> np.ndarray:
+    """Wrench readings (N) of a probe held still in free air, the probe Jacobian, its rotation
+    and the torque sensors' error."""
+    env, out = _held(**settings)
     J = env.loop._dyn.jac  # (6, nv) at the probe site, this state
     R = env.data.site_xmat[env._probe_site].reshape(3, 3)
     dof = env.loop.index.dof
     err = env.loop.torque_sensor_error
     env.close()
-    return np.array(out), J[:, dof], R, err
+    return out, J[:, dof], R, err
 
 
 def test_torque_sensor_offsets_and_noise_reach_the_wrench_estimate():
@@ -353,21 +360,9 @@ def test_the_wrench_estimate_maps_torques_with_the_robots_own_jacobian():
     probe frame (J_b computed here on a fresh MjData at the read angles), not the true one."""
     import mujoco
 
-    from russ_sim.envs.scan_env import ScanEnv
     from russ_sim.sensors.errors import joint_offsets
-    from russ_sim.transforms import quat_to_rotvec
 
-    env = ScanEnv(task="static_scan", moves=0, start_parked=False, observe_rgb=False, observe_depth=False,
-                  observe_bmode=False, still_every_s=0.0, torque_offset_nm=0.3, torque_noise_nm=0.0,
-                  joint_offset_deg=2.0, device_seed=5)
-    obs, _ = env.reset(seed=3)
-    p = obs["probe_pose"]
-    action = np.concatenate([p[:3], quat_to_rotvec(p[3:]), [0.0]])
-    out = []
-    for k in range(150):
-        obs, *_ = env.step(action)
-        if k >= 50:
-            out.append(obs["wrench"][:3].copy())
+    env, out = _held(torque_offset_nm=0.3, torque_noise_nm=0.0, joint_offset_deg=2.0, device_seed=5)
     dof, site = env.loop.index.dof, env._probe_site
     offset = env.loop.torque_sensor_error.offset
     b = mujoco.MjData(env.model)

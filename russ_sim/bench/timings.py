@@ -123,7 +123,7 @@ def component_timings(repeats: int = 10) -> dict:
     def step(with_errors: bool):  # the same env and state, the robot's error model on or off
         real_env.loop.torque_sensor_error, real_env.loop.wrench_kinematics = errors if with_errors else (None, None)
         real_env.loop.step(real_env._true_target(pressed) if with_errors else pressed, 1)
-        real_env.probe_pose() if with_errors else real_env.true_probe_pose()
+        return real_env.probe_pose() if with_errors else real_env.true_probe_pose()
 
     ideal_step_ms, out["control_step_in_contact_realistic_ms"] = _paired_ms(lambda: step(False), lambda: step(True),
                                                                            repeats * 10)

@@ -221,22 +221,27 @@ def _one_at_a_time(experiment: str, settings: dict, vary: Sequence[Mapping], tin
         if len(item) != 1:
             raise ConfigError(f"--arm takes one KEY=VALUE, got {dict(item)!r}")
         (key, value), = item.items()
-        both = {**settings, key: value}
-        v = _resolve(experiment, both, tiny)[key]
-        if v == (base[key] if key in base else _reference_value(experiment, settings, key, tiny)):
+        resolved = _resolve(experiment, {**settings, key: value}, tiny)
+        v = resolved[key]
+        reference = base[key] if key in base else _reference_value(experiment, settings, key, tiny)
+        if reference is not _UNKNOWN and v == reference:
             raise ConfigError(f"--arm {key}={label_value(v)} is the reference arm's own value: an arm must differ from it", key)
         arm = {key: v}
         if any(a["arm"] == arm for a in arms):
             raise ConfigError(f"--arm {arm_label(arm)} given twice", key)
-        arms.append({"label": arm_label(arm), "arm": arm, "settings": _resolve(experiment, both, tiny)})
+        arms.append({"label": arm_label(arm), "arm": arm, "settings": resolved})
     return base, {}, arms
 
 
+_UNKNOWN = object()
+
+
 def _reference_value(experiment: str, settings: dict, key: str, tiny: bool) -> Any:
-    """`key`'s value in the reference arm when --set leaves it alone (None: not known here)."""
+    """`key`'s value in the reference arm when --set leaves it alone (_UNKNOWN for an
+    experiment without a task, whose own settings' defaults are its own)."""
     exp = EXPERIMENTS[experiment]
     if exp.task is None:
-        return None
+        return _UNKNOWN
     spec = exp.episodes(1, tiny)[0]
     task, overrides, _ = exp.task({**spec, "settings": dict(settings)}, tiny)
     return _jsonable(getattr(load_task(task, **overrides), key))
