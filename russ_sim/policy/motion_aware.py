@@ -385,34 +385,10 @@ class MotionAwarePolicy:
                 if check.triggered:
                     # the arm moved before the scan began: stop, re-register, and start this
                     # sweep from the same pose carried by T_mc (no frame of it was taken)
-                    self._break_s = self.s
-                    self._break_pose = make_transform(R0, p0)
-                    self.log(t, "motion_detected", dice=float(check.dice), s=self.s, break_s=self.s,
-                             phase="descend")
-                    self._target = (p_now.copy(), R_now.copy(), 0.0)
-                    self._enter(Phase.STOPPED, t)
-                    return np.concatenate([p_now, mat_to_rotvec(R_now), [0.0]])
-            self._target = (p0, R0, c.scan_force_n)
-            a = min(1.0, self.dt / FORCE_FILTER_S)
-            self._force_filtered = force_est if self._force_filtered is None else (
-                self._force_filtered + a * (force_est - self._force_filtered))
-            if force_est <= CONTACT_N:
-                self._contact_since = None
-            elif self._contact_since is None:
-                self._contact_since = t
-            if abs(self._force_filtered - c.scan_force_n) > SETTLE_TOL_N:
-                self._settled_since = None
-            elif self._settled_since is None:
-                self._settled_since = t
-            settled = self._settled_since is not None and t - self._settled_since >= SETTLE_S
-            overdue = self._contact_since is not None and t - self._contact_since >= SETTLE_MAX_S
-            if settled or overdue:
-                if not settled:
-                    self.log(t, "unsettled_start", force_n=float(self._force_filtered))
-                self._enter(Phase.SCAN, t, s=self.s, sweep=self.sweep)
-                self._scan_t0 = t
-                self._s0 = self.s
-                self._sweep_start = make_transform(R0, p0)  # the break pose if no frame of this sweep survives
+                    self._break_s, self._break_pose = self.s, make_transform(R0, p0)
+                    self._stop_for_motion(t, check, p_now, R_now, phase="descend")
+            if self.phase is Phase.DESCEND:
+                self._descend_step(force_est, p0, R0, t)
         elif ph is Phase.SCAN:
             self._scan_step(obs, info, t, p_now, R_now)
         elif ph is Phase.STOPPED:
@@ -456,6 +432,31 @@ class MotionAwarePolicy:
                 self._decide_resume(t, None if still is None else self._marker(still, t))
         p, R, f = self._target
         return np.concatenate([p, mat_to_rotvec(R), [f]])
+
+    def _descend_step(self, force_est: float, p0, R0, t: float) -> None:
+        """Press at the sweep's start pose; start the scan once the filtered force has settled."""
+        c = self.config
+        self._target = (p0, R0, c.scan_force_n)
+        a = min(1.0, self.dt / FORCE_FILTER_S)
+        self._force_filtered = force_est if self._force_filtered is None else (
+            self._force_filtered + a * (force_est - self._force_filtered))
+        if force_est <= CONTACT_N:
+            self._contact_since = None
+        elif self._contact_since is None:
+            self._contact_since = t
+        if abs(self._force_filtered - c.scan_force_n) > SETTLE_TOL_N:
+            self._settled_since = None
+        elif self._settled_since is None:
+            self._settled_since = t
+        settled = self._settled_since is not None and t - self._settled_since >= SETTLE_S
+        overdue = self._contact_since is not None and t - self._contact_since >= SETTLE_MAX_S
+        if settled or overdue:
+            if not settled:
+                self.log(t, "unsettled_start", force_n=float(self._force_filtered))
+            self._enter(Phase.SCAN, t, s=self.s, sweep=self.sweep)
+            self._scan_t0 = t
+            self._s0 = self.s
+            self._sweep_start = make_transform(R0, p0)  # the break pose if no frame of this sweep survives
 
     def _register_initial(self, obs, info, t) -> None:
         from russ_sim.registration import register_ct
@@ -564,15 +565,20 @@ class MotionAwarePolicy:
                 self._break_s = self.frame_s[-1] if same else self._s0
                 # the pose the last good frame was taken at: where the scan picks up again
                 self._break_pose = self.frames[-1].T_base_probe.copy() if same else self._sweep_start.copy()
-                self.log(t, "motion_detected", dice=float(check.dice), s=self.s, break_s=self._break_s)
-                self._target = (p_now.copy(), R_now.copy(), 0.0)
-                self._enter(Phase.STOPPED, t)
+                self._stop_for_motion(t, check, p_now, R_now)
                 return
         if self.s >= self._s_end - 1e-9:
             self.sweep_complete = True
             up = p - HOVER_M * 3 * R[:, 2]
             self._segment = Segment(p, R, up, R, t)
             self._enter(Phase.FINISH, t)
+
+    def _stop_for_motion(self, t, check, p_now, R_now, **detail) -> None:
+        """The Dice monitor fired: hold the probe where it is, without force, and stop
+        (`_break_s` / `_break_pose` already say where the sweep picks up again)."""
+        self.log(t, "motion_detected", dice=float(check.dice), s=self.s, break_s=self._break_s, **detail)
+        self._target = (p_now.copy(), R_now.copy(), 0.0)
+        self._enter(Phase.STOPPED, t)
 
     def _record_frame(self, obs, t, p_now, R_now) -> None:
         if self._last_frame_pos is not None and np.linalg.norm(p_now - self._last_frame_pos) < FRAME_STEP_M:
