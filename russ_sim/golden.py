@@ -108,7 +108,7 @@ def main(argv: list[str] | None = None) -> int:
             print(f"wrote {path}")
     print(f"summary {rec['summary_sha256'][:16]}  frames " + " ".join(f"{k} {v[:12]}" for k, v in rec["frames"].items()))
     if args.check:
-        diff = differences(json.loads(Path(args.check).read_text()), rec)
+        diff = differences(json.loads(Path(args.check).read_text()), json.loads(dumps(rec)))  # as written: tuples are lists
         print("\n".join(diff[:20]) if diff else f"matches {args.check}")
         return 1 if diff else 0
     return 0

@@ -1,9 +1,12 @@
-"""Speckle size of the twin's B-mode (russ_sim.sensors.speckle): the probe pressed at 5 N on
-the upper arm above the artery; the muscle beside the lumen, and bands of the image at
-increasing depth (bands that cross an interface read larger: the figure is for speckle).
+"""The twin's B-mode against its physics reference: the probe pressed at 5 N above the
+artery, speckle size (russ_sim.sensors.speckle) in blocks of muscle 3 mm deep at increasing
+depth beside the SIMUS figures the PSF is calibrated to, the mean muscle level over depth
+under the TGC preset (no bone or lumen above), and the lumen's haze.
 
-    python scripts/bmode_speckle_size.py
+    python scripts/bmode_speckle_size.py [--x -0.12]
 """
+
+import argparse
 
 import mujoco
 import numpy as np
@@ -14,42 +17,63 @@ from russ_sim.phantom import ArmPhantom
 from russ_sim.phantom.pose import phantom_pose, skin_point
 from russ_sim.planning.orientation import probe_down_quat
 from russ_sim.scene import build_model, reset_to_home
-from russ_sim.sensors.speckle import envelope_from_bmode, speckle_size
+from russ_sim.sensors.psf import load_reference
+from russ_sim.sensors.speckle import envelope_from_bmode, speckle_size, uniform_columns
 from russ_sim.sensors.ultrasound import UltrasoundConfig, UltrasoundProbe
 
-STATION_X = -0.12  # phantom x: upper arm, no bone right under the face
+MUSCLE, BONE = 3, 4
+EDGE_PX = 60  # columns left out at each side: the aperture's edge fall-off
 
 
 def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    ap.add_argument("--x", type=float, default=-0.12, help="phantom x of the station (m; upper arm: -0.12)")
+    args = ap.parse_args()
     m = build_model()
     d = mujoco.MjData(m)
     reset_to_home(m, d)
     ph = ArmPhantom()
     R, p = phantom_pose(m, d)
-    centre = ph.artery_centerline(np.array([STATION_X]))[0]
-    point, q = skin_point(ph, R, p, STATION_X, centre[1]), probe_down_quat(R)
+    centre = ph.artery_centerline(np.array([args.x]))[0]
+    point, q = skin_point(ph, R, p, args.x, centre[1]), probe_down_quat(R)
     loop = ControlLoop(m, d)
     approach(loop, point, q, 5.0)
     loop.step(Target(point, q, 5.0), n_control=100)
     cfg = UltrasoundConfig()
-    frame = UltrasoundProbe(m, cfg).render(d)
-    spacing = (cfg.depth / cfg.height, cfg.aperture / cfg.width)
-    rows, cols = np.nonzero(frame.vessel_mask)
-    muscle = frame.image[rows.min():rows.max(), 20:cols.min() - 20]
-    s = speckle_size(envelope_from_bmode(muscle, cfg.dynamic_range), spacing)
-    print(f"configured PSF FWHM: axial {1e3 * cfg.axial_resolution:.2f} mm, lateral {1e3 * cfg.lateral_resolution:.2f} mm")
-    print(f"muscle beside the lumen ({1e3 * rows.min() * spacing[0]:.0f}-{1e3 * rows.max() * spacing[0]:.0f} mm deep): "
-          f"axial {1e3 * s.axial:.2f} mm, lateral {1e3 * s.lateral:.2f} mm")
-    band = int(round(0.006 / spacing[0]))
-    for top in range(0, cfg.height - band + 1, band):
-        region = frame.image[top:top + band]
-        black = float(np.mean(region == 0))
-        if black > 0.05:
-            print(f"  {1e3 * top * spacing[0]:4.0f}-{1e3 * (top + band) * spacing[0]:2.0f} mm: {100 * black:.0f} % black, skipped")
+    f = UltrasoundProbe(m, cfg).render(d)
+    px = cfg.depth / cfg.height
+    pts = load_reference()["point_targets"]
+    ref_d = [p["peak_depth_m"] for p in pts]
+    # muscle with no bone or lumen above it in its scanline (no shadow or enhancement), clear of the edges
+    clear = (np.cumsum(f.tissue == BONE, axis=0) == 0) & (np.cumsum(f.vessel_mask, axis=0) == 0)
+    inner = np.where(clear, f.tissue, 0)
+    inner[:, :EDGE_PX] = inner[:, -EDGE_PX:] = 0
+    print("depth    twin axial / lateral    SIMUS axial / lateral (mm)")
+    for depth in np.arange(0.005, 0.0501, 0.005):
+        rows = slice(int(round((depth - 0.0015) / px)), int(round((depth + 0.0015) / px)))
+        cols = uniform_columns(inner, MUSCLE, rows)
+        ra = 1e3 * np.interp(depth, ref_d, [p["speckle_axial_fwhm_0.1mm_m"] for p in pts])
+        rl = 1e3 * np.interp(depth, ref_d, [p["speckle_lateral_fwhm_m"] for p in pts])
+        if cols.stop - cols.start < 60:
+            print(f"{1e3 * depth:4.0f} mm   (no block of muscle)       {ra:.3f} / {rl:.3f}")
             continue
-        s = speckle_size(envelope_from_bmode(region, cfg.dynamic_range), spacing)
-        print(f"  {1e3 * top * spacing[0]:4.0f}-{1e3 * (top + band) * spacing[0]:2.0f} mm: "
-              f"axial {1e3 * s.axial:.2f} mm, lateral {1e3 * s.lateral:.2f} mm")
+        s = speckle_size(envelope_from_bmode(f.image[rows, cols], cfg.dynamic_range), (px, px))
+        print(f"{1e3 * depth:4.0f} mm   {1e3 * s.axial:.3f} / {1e3 * s.lateral:.3f} ({cols.stop - cols.start:3d} cols)   "
+              f"{ra:.3f} / {rl:.3f}")
+    t = f.tissue
+    ok = (t == MUSCLE) & (np.cumsum(t == BONE, axis=0) == 0) & (np.cumsum(f.vessel_mask, axis=0) == 0)
+    ok[:, :EDGE_PX] = ok[:, -EDGE_PX:] = False
+    power = 10 ** ((f.image.astype(float) / 255.0 - 1.0) * cfg.dynamic_range / 10.0)
+    levels = []
+    for top in np.arange(0.005, 0.045, 0.005):
+        rows = slice(int(round(top / px)), int(round((top + 0.005) / px)))
+        if ok[rows].sum() > 2000:
+            levels.append((top, 10 * np.log10(power[rows][ok[rows]].mean())))
+    med = np.median([v for _, v in levels])
+    print("muscle level re the median (dB): " + ", ".join(f"{1e3 * a:.0f}-{1e3 * a + 5:.0f} mm {v - med:+.1f}" for a, v in levels))
+    lumen = f.image[f.vessel_mask]
+    print(f"lumen: {lumen.size} px, {100 * np.mean(lumen == 0):.1f} % pure black, median grey {np.median(lumen):.0f} "
+          f"(muscle {np.median(f.image[t == MUSCLE]):.0f})")
 
 
 if __name__ == "__main__":

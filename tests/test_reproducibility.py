@@ -20,12 +20,13 @@ GOLDEN = Path(__file__).parent / "golden" / "episode.json"
 REGENERATE = "python -m russ_sim.golden --write tests/golden/episode.json"
 
 
-def _in_subprocess(tmp_path: Path, sensors: str, threads: int) -> dict:
+def _in_subprocess(tmp_path: Path, sensors: str, threads: int) -> tuple[dict, subprocess.CompletedProcess]:
     out = tmp_path / f"{sensors}_{threads}.json"
-    cmd = [sys.executable, "-m", "russ_sim.golden", "--sensors", sensors, "--threads", str(threads), "--json", str(out)]
+    cmd = [sys.executable, "-m", "russ_sim.golden", "--sensors", sensors, "--threads", str(threads), "--json", str(out),
+           "--check", str(GOLDEN)]
     run = subprocess.run(cmd, capture_output=True, text=True, timeout=900)
-    assert run.returncode == 0, run.stderr[-3000:]
-    return json.loads(out.read_text())
+    assert out.exists(), run.stderr[-3000:]
+    return json.loads(out.read_text()), run
 
 
 def test_golden_record_is_the_episode_it_claims():
@@ -43,7 +44,38 @@ def test_golden_record_is_the_episode_it_claims():
 @pytest.mark.slow
 @pytest.mark.parametrize("sensors, threads", [("inline", 1), ("process", 2)])
 def test_same_seed_same_episode_in_a_fresh_process(tmp_path, sensors, threads):
-    other = _in_subprocess(tmp_path, sensors, threads)
+    other, run = _in_subprocess(tmp_path, sensors, threads)
     diff = differences(json.loads(GOLDEN.read_text()), other)
     assert not diff, (f"{sensors} sensors, {threads} thread(s): the episode differs from the golden record "
                       f"(if on purpose: {REGENERATE}):\n" + "\n".join(diff[:30]))
+    assert run.returncode == 0 and "matches" in run.stdout, run.stdout[-2000:] + run.stderr[-2000:]  # --check agrees
+
+
+_CONFIDENCE_DIGEST = """
+import hashlib, numpy as np
+from russ_sim.sensors.confidence import confidence_map
+rng = np.random.default_rng(5)
+img = np.clip(rng.rayleigh(60.0, (550, 375)), 0, 255)
+img[180:260, 120:220] *= 0.1  # a dark lumen-like patch
+img[:, :40] = 0.0  # uncoupled scanlines
+c = confidence_map(img.astype(np.uint8))
+print(hashlib.sha256(np.ascontiguousarray(c).tobytes()).hexdigest())
+"""
+
+
+@pytest.mark.slow
+def test_confidence_map_is_the_same_compiled_or_loaded_from_the_numba_cache(tmp_path):
+    """The first process on a machine compiles the kernels, later ones load them from
+    numba's disk cache: both must compute the same map, or a seed's episode would differ
+    between the first run after an install and the next."""
+    import os
+
+    env = dict(os.environ, NUMBA_CACHE_DIR=str(tmp_path / "numba"))
+    digests = []
+    for _ in range(2):  # the first run compiles into the empty cache, the second loads from it
+        run = subprocess.run([sys.executable, "-c", _CONFIDENCE_DIGEST], capture_output=True, text=True, env=env,
+                             timeout=900)
+        assert run.returncode == 0, run.stderr[-3000:]
+        digests.append(run.stdout.strip().splitlines()[-1])
+    assert any((tmp_path / "numba").rglob("*.nbi")), "the first run wrote no numba cache"
+    assert digests[0] == digests[1], digests

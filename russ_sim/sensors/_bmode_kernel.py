@@ -44,10 +44,11 @@ def scanline_sources(
     ct, ct_origin, ct_spacing,
     art_x0, art_dx, art_y, art_z, art_r, art_wall,
     tissue_z, tissue_step_gain, tissue_echo, seed, echo_scale, spec_scale, reverb,
-    amp_table, cos_table, sin_table,
-    src_re, src_im, mask,
+    amp_table, cos_table, sin_table, cell_inv,
+    src_re, src_im, mask, tissue,
 ):
-    """Complex echo sources (H, W) along every scanline and the lumen mask."""
+    """Complex echo sources (H, W) along every scanline, the lumen mask and the tissue label
+    of every pixel (0: air, or nothing imaged). cell_inv: 1 / the scatterer cell's size (m)."""
     H = depths.shape[0]
     W = face.shape[0]
     nx, ny, nz = ct.shape
@@ -60,6 +61,7 @@ def scanline_sources(
                 src_re[v, u] = reverb[v]
                 src_im[v, u] = 0.0
                 mask[v, u] = False
+                tissue[v, u] = 0
             continue
         started = False
         blocked = False
@@ -107,6 +109,7 @@ def scanline_sources(
                 src_re[v, u] = 0.0
                 src_im[v, u] = 0.0
                 mask[v, u] = False
+                tissue[v, u] = 0
                 continue
             zc = tissue_z[lab_eff]
             refl = 0.0
@@ -115,13 +118,14 @@ def scanline_sources(
                 refl = min(rr * rr, 0.999)
             z_prev = zc
             gain *= (1.0 - refl) * tissue_step_gain[lab_eff]
-            h = _hash(int(np.floor(px * 1e4)), int(np.floor(py * 1e4)), int(np.floor(pz * 1e4)), seed)
+            h = _hash(int(np.floor(px * cell_inv)), int(np.floor(py * cell_inv)), int(np.floor(pz * cell_inv)), seed)
             amp = amp_table[int(h >> np.uint64(64 - 16))]
             ph = int(h & np.uint64((1 << 12) - 1))
             spec = np.sqrt(refl) * spec_scale if refl > 0.0 else 0.0
             src_re[v, u] = (echo * amp * cos_table[ph] + spec) * gain
             src_im[v, u] = echo * amp * sin_table[ph] * gain
             mask[v, u] = lumen
+            tissue[v, u] = lab
 
 
 MANTISSA_BITS = 10
@@ -134,66 +138,136 @@ def log2_mantissa_table() -> np.ndarray:
 
 
 @njit(cache=True, fastmath=True, parallel=True)  # output rows are independent
-def _box_rows(a, half, tmp):
-    """In place: a[v] ← Σ_{|k| ≤ half} a[v + k] along axis 0 (zero outside); tmp: ≥ H rows.
-    The taps are summed directly, each a pass over whole rows (vectorised): a prefix sum
-    is a serial chain, slower at these half-widths of 1–2."""
+def _axial_fir(a, taps, span, tmp):
+    """In place: a[v] ← Σ_k taps[v, k]·a[v + k − K] along axis 0 (zero outside), each output
+    row with its own taps (the PSF's depth dependence) over |k − K| ≤ span[v] (the rest
+    are negligible); taps: (H, 2K + 1); tmp: (≥ H, W)."""
     H, W = a.shape
+    K = (taps.shape[1] - 1) // 2
     for v in prange(H):
         for u in range(W):
             tmp[v, u] = a[v, u]
     for v in prange(H):
-        lo = max(0, v - half)
-        hi = min(H, v + half + 1)
         for u in range(W):
-            a[v, u] = tmp[lo, u]
-        for k in range(lo + 1, hi):
-            for u in range(W):
-                a[v, u] += tmp[k, u]
+            a[v, u] = np.float32(0.0)
+        for k in range(K - span[v], K + span[v] + 1):
+            j = v + k - K
+            if 0 <= j < H:
+                w = taps[v, k]
+                for u in range(W):
+                    a[v, u] += w * tmp[j, u]
 
 
-@njit(cache=True, fastmath=True, inline="always")
-def _box_cols(row, half, pad):
-    """In place along one row: row[u] ← Σ_{|k| ≤ half} row[u + k] (zero outside); pad:
-    W + 2·half scratch. Tap by tap over the whole row, as _box_rows (a prefix sum along
-    the row is a serial chain: 0.58× the time of the whole PSF pass, measured)."""
-    W = row.shape[0]
-    for u in range(half):
-        pad[u] = np.float32(0.0)
-        pad[W + half + u] = np.float32(0.0)
-    for u in range(W):
-        pad[half + u] = row[u]
-    for u in range(W):
-        row[u] = pad[u]
-    for k in range(1, 2 * half + 1):
+@njit(cache=True, fastmath=True, parallel=True)  # output rows are independent
+def _lateral_fir(src, taps, span, out):
+    """out[v, u] = Σ_k taps[v, k]·src[v, u + k − K] (zero outside the row), |k − K| ≤ span[v]:
+    one whole-row pass per tap pair, on the 2-D arrays (a per-row padded copy is 2× slower)."""
+    H, W = src.shape
+    K = (taps.shape[1] - 1) // 2
+    for v in prange(H):
+        c = taps[v, K]
         for u in range(W):
-            row[u] += pad[u + k]
+            out[v, u] = c * src[v, u]
+        for d in range(1, span[v] + 1):
+            wl = taps[v, K - d]
+            wr = taps[v, K + d]
+            for u in range(d, W):
+                out[v, u] += wl * src[v, u - d]
+            for u in range(W - d):
+                out[v, u] += wr * src[v, u + d]
 
 
-@njit(cache=True, fastmath=True, parallel=True)  # rows in blocks on the cores; the same image on one (measured)
-def psf_power(src_re, src_im, axial_half, lateral_half, gain, tgc_gain, tmp, power):
-    """power = |PSF ⊛ sources|² × TGC², the baseband PSF being three box filters along
-    each axis (a Gaussian to within a few per cent — central limit theorem), which costs
-    a few additions per pixel instead of a 7 × 13-tap convolution.
-    axial_half, lateral_half: half-widths of the boxes; gain: the PSF's total weight;
-    tmp: (≥ H, W) float32 scratch. src_re, src_im are overwritten."""
+_PED_LANES = 16  # recursions run side by side: 8 rows × (real, imaginary)
+
+
+@njit(cache=True, fastmath=True, parallel=True)  # blocks of rows are independent
+def _lateral_pedestal(src_re, src_im, ped_amp, ped_decay, out_re, out_im):
+    """out[v, u] += ped_amp[v]·Σ_k ped_decay[v]^|k|·src[v, u + k] for the real and imaginary
+    parts: a forward and a backward one-pole recursion along each row (O(1) per pixel, any
+    reach). The recursion is serial along the row, so 8 rows' real and imaginary parts run
+    side by side on a transposed copy (vectorised across the lanes)."""
     H, W = src_re.shape
-    for _ in range(3):
-        _box_rows(src_re, axial_half, tmp)
-        _box_rows(src_im, axial_half, tmp)
-    n_blocks = 32
-    for blk in prange(n_blocks):
-        pad = np.empty(W + 2 * lateral_half, dtype=np.float32)
-        for v in range(blk * H // n_blocks, (blk + 1) * H // n_blocks):
-            rr = src_re[v]
-            ri = src_im[v]
-            for _ in range(3):
-                _box_cols(rr, lateral_half, pad)
-                _box_cols(ri, lateral_half, pad)
-            g2 = (gain * tgc_gain[v]) ** 2
-            pv = power[v]
+    rows = _PED_LANES // 2
+    n_blocks = (H + rows - 1) // rows
+    for b in prange(n_blocks):
+        v0 = b * rows
+        n = min(rows, H - v0)
+        buf = np.zeros((W, _PED_LANES), dtype=np.float32)
+        acc_f = np.empty((W, _PED_LANES), dtype=np.float32)
+        d = np.zeros(_PED_LANES, dtype=np.float32)
+        amp = np.zeros(_PED_LANES, dtype=np.float32)
+        for r in range(n):
+            d[2 * r] = d[2 * r + 1] = ped_decay[v0 + r]
+            amp[2 * r] = amp[2 * r + 1] = ped_amp[v0 + r]
             for u in range(W):
-                pv[u] = (rr[u] * rr[u] + ri[u] * ri[u]) * g2 + np.float32(1e-30)
+                buf[u, 2 * r] = src_re[v0 + r, u]
+                buf[u, 2 * r + 1] = src_im[v0 + r, u]
+        acc = np.zeros(_PED_LANES, dtype=np.float32)
+        for u in range(W):  # Σ_{k ≥ 0} d^k src[u − k]
+            for r in range(_PED_LANES):
+                acc[r] = buf[u, r] + d[r] * acc[r]
+                acc_f[u, r] = acc[r]
+        acc[:] = 0.0
+        for u in range(W - 1, -1, -1):  # + Σ_{k ≥ 1} d^k src[u + k]
+            for r in range(_PED_LANES):
+                acc_f[u, r] = amp[r] * (acc_f[u, r] + d[r] * acc[r])
+                acc[r] = buf[u, r] + d[r] * acc[r]
+        for r in range(n):
+            if amp[2 * r] > 0:
+                for u in range(W):
+                    out_re[v0 + r, u] += acc_f[u, 2 * r]
+                    out_im[v0 + r, u] += acc_f[u, 2 * r + 1]
+
+
+@njit(cache=True)
+def aperture_power(coupled, rx_half, tx_half, ext, n_top, out):
+    """out[v, u]: the fraction of scanline u's apertures that sends into and hears from the
+    tissue — transmit (half-width tx_half px) × receive at row v (rx_half[v] px) — counting
+    the elements on the array (the image's columns and `ext` more at each end, those coupled
+    as the end column) that are coupled; each aperture is at most the array's width.
+    Diffuse echoes after delay-and-sum carry power ∝ the elements summed. The top n_top
+    rows of an uncoupled line keep 1: its own face–air reverberation."""
+    H, W = out.shape
+    n = W + 2 * ext
+    csum = np.zeros(n + 1)
+    for i in range(n):
+        j = min(max(i - ext, 0), W - 1)
+        csum[i + 1] = csum[i] + (1.0 if coupled[j] else 0.0)
+    txf = np.empty(W)
+    tw = min(2 * tx_half + 1, n)
+    for u in range(W):
+        c = u + ext
+        txf[u] = (csum[min(n, c + tx_half + 1)] - csum[max(0, c - tx_half)]) / tw
+    for v in range(H):
+        h = rx_half[v]
+        rw = min(2 * h + 1, n)
+        for u in range(W):
+            c = u + ext
+            f = txf[u] * (csum[min(n, c + h + 1)] - csum[max(0, c - h)]) / rw
+            if v < n_top and not coupled[u]:
+                f = 1.0
+            out[v, u] = f
+
+
+@njit(cache=True, fastmath=True, parallel=True)  # output rows are independent
+def psf_power(src_re, src_im, axial_taps, axial_span, lateral_taps, lateral_span, ped_amp, ped_decay, row_gain2,
+              aperture, tmp, out_re, out_im, power):
+    """power = |PSF ⊛ sources|² × gain: the baseband PSF separable per depth, axial taps
+    per output row, then per row the lateral main lobe and its side-lobe pedestal.
+    axial_taps (H, 2Ka + 1), lateral_taps (H, 2Kl + 1) and the half-widths that matter
+    (axial_span, lateral_span: (H,) int); ped_amp, ped_decay (H,); row_gain2: (H,) power
+    gain (TGC); aperture: (H, W) the apertures' coupled fraction (aperture_power); tmp:
+    (≥ H, W), out_re, out_im: (H, W) float32 scratch. src_re, src_im are overwritten."""
+    H, W = src_re.shape
+    _axial_fir(src_re, axial_taps, axial_span, tmp)
+    _axial_fir(src_im, axial_taps, axial_span, tmp)
+    _lateral_fir(src_re, lateral_taps, lateral_span, out_re)
+    _lateral_fir(src_im, lateral_taps, lateral_span, out_im)
+    _lateral_pedestal(src_re, src_im, ped_amp, ped_decay, out_re, out_im)
+    for v in prange(H):
+        g = row_gain2[v]
+        for u in range(W):
+            power[v, u] = (out_re[v, u] * out_re[v, u] + out_im[v, u] * out_im[v, u]) * (g * aperture[v, u]) + np.float32(1e-30)
 
 
 @njit(cache=True)

@@ -1061,7 +1061,7 @@ def _prolong_add(ec, pw, pe, x):
                 x[c, r] += v
 
 
-@njit(cache=True)
+@njit  # not cached: its cached object code computed other roundings than the same function compiled in-process (tests/test_reproducibility.py)
 def _setup(Cs, Ss, Es, SEs, NEs, cps, invs, fs, pws, pes):
     """Every level below the finest: interpolation, Galerkin operator, smoother factors."""
     L = len(Cs)

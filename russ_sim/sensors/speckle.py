@@ -14,7 +14,7 @@ from __future__ import annotations
 from typing import NamedTuple
 
 import numpy as np
-from scipy.ndimage import gaussian_filter1d
+from scipy.ndimage import gaussian_filter
 
 TREND_SMOOTH_M = 0.002  # σ of the depth trend's smoothing: several speckles long
 
@@ -45,18 +45,20 @@ def _half_width(profile: np.ndarray) -> float:
 
 def speckle_size(envelope: np.ndarray, spacing: tuple[float, float]) -> SpeckleSize:
     """Speckle FWHM of a (rows = depth, columns = lateral) region of linear envelope samples
-    `spacing` = (axial, lateral) metres apart. The intensity is divided by its depth trend
-    first, so attenuation against the gain does not widen the axial figure."""
+    `spacing` = (axial, lateral) metres apart. The intensity is divided by its smooth trend
+    first, so a level that changes over the region does not widen the figures."""
     env = np.asarray(envelope, dtype=float)
     if env.ndim != 2 or min(env.shape) < 8:
         raise ValueError(f"envelope must be a 2-D region of at least 8 × 8 samples, got shape {env.shape}")
     if not all(s > 0 for s in spacing):
         raise ValueError(f"spacing must be two lengths > 0 m, got {spacing!r}")
     intensity = env**2
-    # the depth trend, smoothed over TREND_SMOOTH_M: dividing each row by its own mean would
-    # also remove the speckle's own row-to-row fluctuation and narrow the lateral figure
-    trend = gaussian_filter1d(intensity.mean(axis=1), TREND_SMOOTH_M / spacing[0], mode="nearest")
-    intensity = intensity / trend[:, None]
+    # the level's trend, smoothed over TREND_SMOOTH_M along both axes (attenuation against the
+    # gain in depth; across the beam, enhancement under a lumen or the aperture's edge):
+    # dividing each row by its own mean would also remove the speckle's own row-to-row
+    # fluctuation and narrow the lateral figure
+    trend = gaussian_filter(intensity, (TREND_SMOOTH_M / spacing[0], TREND_SMOOTH_M / spacing[1]), mode="nearest")
+    intensity = intensity / trend
     x = intensity - intensity.mean()
     H, W = x.shape
     shape = (2 * H, 2 * W)  # zero-padded: the linear, not the circular, autocovariance
@@ -67,3 +69,16 @@ def speckle_size(envelope: np.ndarray, spacing: tuple[float, float]) -> SpeckleS
         raise ValueError("the region's intensity does not vary: no speckle to measure")
     acov = acov / acov[0, 0]
     return SpeckleSize(2.0 * _half_width(acov[:, 0]) * spacing[0], 2.0 * _half_width(acov[0, :]) * spacing[1])
+
+
+def uniform_columns(labels: np.ndarray, label: int, rows: slice) -> slice:
+    """The longest run of image columns whose pixels in `rows` all carry `label` (a
+    rectangle of one tissue, for speckle_size); an empty slice if there is none."""
+    block = np.asarray(labels)[rows]
+    ok = np.all(block == label, axis=0).astype(np.int8)
+    if not ok.any():
+        return slice(0, 0)
+    edges = np.diff(np.concatenate([[0], ok, [0]]))
+    starts, ends = np.flatnonzero(edges == 1), np.flatnonzero(edges == -1)
+    k = int(np.argmax(ends - starts))
+    return slice(int(starts[k]), int(ends[k]))

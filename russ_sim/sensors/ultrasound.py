@@ -18,17 +18,22 @@ Per scanline (image column):
     where the acoustic impedance jumps along the beam (R = ((Z₂−Z₁)/(Z₂+Z₁))²), with
     transmission (1 − R) and two-way attenuation 2·α·f·depth accumulated down the
     scanline (bone: strong reflection and 15 dB/cm/MHz ⇒ shadow below);
-  * imaging — baseband (I/Q) point-spread function with the axial and lateral resolution
-    below (three box filters per axis: a Gaussian to a few per cent), on complex
-    scatterers; envelope detection (Rayleigh speckle), time-
-    gain compensation for 0.5 dB/cm/MHz soft tissue, log compression over `dynamic_range`.
+  * clutter — diffuse reverberation clutter as an echo floor `clutter_db` below muscle's,
+    added in power to every tissue's echogenicity (it fills the lumen as on a scanner);
+  * imaging — baseband (I/Q) point-spread function on the complex scatterers, separable
+    per depth and calibrated against a physics simulator (russ_sim.sensors.psf: SIMUS,
+    L11-5v-class array, focus 15 mm, f/1.5 receive): axial width growing with depth as
+    attenuation lowers the centre frequency, lateral main lobe narrowest at the focus,
+    side lobes as a wide pedestal, the aperture's edge fall-off; envelope detection
+    (Rayleigh speckle), a time-gain compensation preset for the arm's layers (skin, fat,
+    muscle: `tgc_db`), log compression over `dynamic_range`.
 Tissue numbers (speed, impedance, attenuation): Sensors 23:5942, 2023, Table A2, and Diagnostics
 13:855, 2023, Table 4; echogenicities are ours.
 """
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from functools import lru_cache
 from typing import NamedTuple
 
@@ -39,11 +44,22 @@ from scipy.interpolate import RegularGridInterpolator
 from russ_sim.phantom import ArmPhantom
 from russ_sim.phantom.files import LabelVolume, load_ct
 from russ_sim.sensors._bmode_kernel import (
+    aperture_power,
     log2_mantissa_table,
     log_compress,
     psf_power,
     scanline_sources,
     scatter_tables,
+)
+from russ_sim.sensors.psf import (
+    AXIAL_FWHM_RANGE_M,
+    LATERAL_FWHM_RANGE_M,
+    LATERAL_HALF,
+    axial_taps_for_speckle,
+    gaussian_taps,
+    kernel_energy,
+    row_kernels,
+    tap_spans,
 )
 
 # Per label: impedance Z (MRayl), attenuation α (dB/cm/MHz), echogenicity (relative).
@@ -51,7 +67,11 @@ from russ_sim.sensors._bmode_kernel import (
 TISSUE_Z = np.array([0.0004, 1.99, 1.39, 1.68, 6.50, 1.75, 1.61, 3.0])
 TISSUE_ALPHA = np.array([0.0, 0.35, 0.63, 1.20, 15.0, 1.20, 0.15, 5.0])
 TISSUE_ECHO = np.array([0.0, 1.6, 0.45, 1.0, 0.3, 1.8, 0.015, 0.0])
-SOFT_TISSUE_ALPHA = 0.5  # dB/cm/MHz, what the TGC compensates
+_SKIN, _FAT, _MUSCLE = 1, 2, 3
+# Amplitude gain on unit-energy PSF kernels: sets the tissue's grey level (muscle's mean
+# ≈ grey 150 of 255 at 60 dB under the TGC preset).
+ECHO_GAIN = 0.47
+SCATTER_CELL_M = 5e-5  # scatterer cells smaller than a pixel's 0.1 mm / √3 diagonal: every pixel its own draw
 
 
 @dataclass(frozen=True)
@@ -65,8 +85,12 @@ class UltrasoundConfig:
     eps0: float = 0.0  # ε0: image top below the element face, m
     frequency: float = 7.6e6  # Hz
     fps: float = 50.0
-    axial_resolution: float = 0.0003  # m, FWHM of the pulse envelope
-    lateral_resolution: float = 0.0006  # m, FWHM of the beam
+    # None: the SIMUS-calibrated, depth-dependent PSF (russ_sim.sensors.psf). A length (m):
+    # a depth-independent Gaussian PSF whose speckle has that FWHM instead (no side lobes when
+    # lateral) — for studies of what resolution does to the pipeline.
+    axial_resolution: float | None = None
+    lateral_resolution: float | None = None
+    clutter_db: float = -30.0  # diffuse clutter floor re muscle's echo; in vivo −30 to 0 dB (Lediju et al. 2008)
     coupling_gap: float = 0.0003  # m: face farther than this above the skin ⇒ uncoupled
     conformity: float = 1.5  # tissue fills gaps up to this × the indentation (ours)
     compression_depth: float = 0.005  # λ, m
@@ -76,10 +100,16 @@ class UltrasoundConfig:
     def __post_init__(self) -> None:
         if not (isinstance(self.width, int) and isinstance(self.height, int)) or self.width <= 1 or self.height <= 1:
             raise ValueError(f"B-mode resolution must be integers > 1, got {self.width}x{self.height}")
-        for name in ("aperture", "depth", "frequency", "fps", "axial_resolution", "lateral_resolution",
-                     "compression_depth", "dynamic_range"):
+        for name in ("aperture", "depth", "frequency", "fps", "compression_depth", "dynamic_range"):
             if not getattr(self, name) > 0:
                 raise ValueError(f"{name} must be > 0, got {getattr(self, name)}")
+        for name, (lo, hi) in (("axial_resolution", AXIAL_FWHM_RANGE_M), ("lateral_resolution", LATERAL_FWHM_RANGE_M)):
+            v = getattr(self, name)
+            if v is not None and not (isinstance(v, (int, float)) and lo <= v <= hi):
+                raise ValueError(f"{name} must be None (the calibrated PSF) or a speckle FWHM in "
+                                 f"[{lo:.2e}, {hi:.2e}] m on the 0.1 mm pixels, got {v!r}")
+        if not (np.isfinite(self.clutter_db) and self.clutter_db <= 0):
+            raise ValueError(f"clutter_db must be a level <= 0 dB re muscle's echo, got {self.clutter_db!r}")
         if self.coupling_gap < 0 or not np.isfinite(self.eps0):
             raise ValueError("coupling_gap must be >= 0 and eps0 finite")
 
@@ -89,6 +119,7 @@ class BModeFrame(NamedTuple):
     image: np.ndarray  # (H, W) uint8
     vessel_mask: np.ndarray  # (H, W) bool, ground truth lumen
     coupled: np.ndarray  # (W,) bool per scanline
+    tissue: np.ndarray | None = None  # (H, W) uint8 tissue label of each pixel (0: air or not imaged)
 
 
 @lru_cache(maxsize=1)
@@ -141,35 +172,68 @@ class UltrasoundProbe:
         self._art_x, self._art_y, self._art_z = stations, centre[:, 1], centre[:, 2]
         self._art_r = self.phantom.artery_radius(stations)
         self._art_xyz = np.column_stack([stations, centre[:, 1], centre[:, 2]])
-        self._axial_half, self._lateral_half, self._psf_gain = self._psf()
+        self._psf_rows = self._psf()
+        self._axial_span, self._lateral_span = tap_spans(self._psf_rows.axial), tap_spans(self._psf_rows.lateral)
+        # The clutter floor, added in power to every tissue's echogenicity (not air's or the board's).
+        clutter = TISSUE_ECHO[_MUSCLE] * 10 ** (config.clutter_db / 20)
+        self._echo = TISSUE_ECHO.copy()
+        self._echo[1:7] = np.sqrt(TISSUE_ECHO[1:7] ** 2 + clutter**2)
         self._compression = np.exp(-self.s / config.compression_depth)
         # Two-way attenuation over one pixel of depth, per tissue: 2·α·f·dz (dB).
         self._step_gain = 10 ** (-2 * TISSUE_ALPHA * (config.frequency / 1e6) * (self.dz * 100) / 20)
         self._scatter = scatter_tables()
         self._log2_table = log2_mantissa_table()
-        self._scratch = tuple(np.empty((config.height, config.width), dtype=np.float32) for _ in range(3))
+        self._scratch = tuple(np.empty((config.height, config.width), dtype=np.float32) for _ in range(5))
         self._row_scratch = np.empty((config.height + 1, config.width), dtype=np.float32)
-        tgc_db = 2 * SOFT_TISSUE_ALPHA * (config.frequency / 1e6) * (self.s * 100)
-        self._tgc = (10 ** (tgc_db / 20)).astype(np.float32)
+        self.tgc_db = self.tgc_preset_db(self.s)
+        self._row_gain2 = ((ECHO_GAIN * 10 ** (self.tgc_db / 20)) ** 2).astype(np.float32)
+        self._aperture = np.empty((config.height, config.width), dtype=np.float32)
+        self._aperture_coupling: np.ndarray | None = None  # the coupling _aperture was computed for
         # Face–air reverberation of an uncoupled scanline: decaying bright bands under the face.
         self._reverb = np.zeros(config.height)
         n_rev = int(round(0.0025 / self.dz))
+        self._n_reverb = n_rev
         period = max(2, int(round(0.0006 / self.dz)))
         self._reverb[:n_rev:period] = 1.2 * np.exp(-np.arange(0, n_rev, period) * self.dz / 0.001)
         self._last: BModeFrame | None = None
 
-    def _psf(self) -> tuple[int, int, float]:
-        """Baseband (I/Q) PSF as three box filters per axis: half-widths (axial, lateral)
-        whose summed variance 3·((2h+1)² − 1)/12 matches the Gaussian of the configured
-        FWHM, and the total weight (that of the Gaussian envelope, for a calibrated gain).
-        The 7.6 MHz carrier is demodulated away (at 0.1 mm/px it would alias: its round-trip
-        period is 0.1 mm); the complex scatterers carry the phase instead."""
+    def _psf(self):
+        """Per-row baseband (I/Q) PSF kernels of unit energy (russ_sim.sensors.psf): the
+        SIMUS-calibrated table, or depth-independent Gaussians where the config sets a
+        resolution. The 7.6 MHz carrier is demodulated away (at 0.1 mm/px it would alias:
+        its round-trip period is 0.1 mm); the complex scatterers carry the phase instead."""
         c = self.config
-        sig_z = c.axial_resolution / 2.355 / self.dz  # pixels
-        sig_y = c.lateral_resolution / 2.355 / (c.aperture / c.width)
-        half = [max(1, int(round((np.sqrt(4 * s**2 + 1) - 1) / 2))) for s in (sig_z, sig_y)]
-        gain = np.sqrt(2 * np.pi) * sig_z / float((2 * half[0] + 1) ** 3 * (2 * half[1] + 1) ** 3)
-        return half[0], half[1], float(gain)
+        dx = c.aperture / c.width
+        k = row_kernels(tuple(self.s.tolist()), self.dz, tuple(self.y_p.tolist()))
+        axial, lateral, ped_amp, ped_decay = k.axial, k.lateral, k.pedestal_amp, k.pedestal_decay
+        H = c.height
+        if c.axial_resolution is not None:
+            axial = np.tile(axial_taps_for_speckle(c.axial_resolution / self.dz), (H, 1))
+        if c.lateral_resolution is not None:
+            # a Gaussian amplitude PSF's speckle FWHM is its own FWHM (speckle.py)
+            lateral = np.tile(gaussian_taps(c.lateral_resolution / dx / 2.355, LATERAL_HALF), (H, 1))
+            ped_amp = np.zeros(H)
+        if c.axial_resolution is not None or c.lateral_resolution is not None:
+            scale = np.array([kernel_energy(a, b, e, q) for a, b, e, q in zip(axial, lateral, ped_amp, ped_decay)]) ** -0.5
+            lateral = lateral * scale[:, None]
+            ped_amp = ped_amp * scale
+        return replace(k, axial=np.ascontiguousarray(axial, np.float32), lateral=np.ascontiguousarray(lateral, np.float32),
+                       pedestal_amp=np.ascontiguousarray(ped_amp, np.float32),
+                       pedestal_decay=np.ascontiguousarray(ped_decay, np.float32))
+
+    def tgc_preset_db(self, depth: np.ndarray) -> np.ndarray:
+        """Time-gain compensation (dB) at depths below the face: the two-way attenuation of
+        the arm's nominal layers (skin, the mean fat thickness, muscle below), as a
+        sonographer sets the sliders for this arm."""
+        p = self.phantom.params
+        f_mhz = self.config.frequency / 1e6
+        skin, fat = p.skin_thickness, float(np.mean(p.fat_thickness))
+        s = np.asarray(depth, dtype=float)
+        in_skin = np.clip(s, 0, skin)
+        in_fat = np.clip(s - skin, 0, fat)
+        in_muscle = np.clip(s - skin - fat, 0, None)
+        one_way_db = 100 * (TISSUE_ALPHA[_SKIN] * in_skin + TISSUE_ALPHA[_FAT] * in_fat + TISSUE_ALPHA[_MUSCLE] * in_muscle)
+        return 2 * f_mhz * one_way_db
 
     def _probe_in_phantom(self, data: mujoco.MjData) -> tuple[np.ndarray, np.ndarray]:
         """The probe's position and axes in the phantom frame."""
@@ -253,20 +317,25 @@ class UltrasoundProbe:
         # squeezed (pressed in) or pulled up (bulge): the skin stays at the face, deep
         # anatomy keeps its true position (lookup depth s + gap·exp(−s/λ)).
         H, W = c.height, c.width
-        src_re, src_im, power = self._scratch  # reused every frame (float32: twice the SIMD width)
+        src_re, src_im, power, out_re, out_im = self._scratch  # reused every frame (float32: twice the SIMD width)
         mask = np.empty((H, W), dtype=np.bool_)
+        tissue = np.empty((H, W), dtype=np.uint8)
         scanline_sources(
             face, beam, np.clip(gap, -0.05, 0.05), coupled, self.s, self._compression,
             self.ct.labels, self.ct.origin, self.ct.spacing,
             float(self._art_x[0]), float(self._art_x[1] - self._art_x[0]), self._art_y, self._art_z, self._art_r,
-            self.phantom.params.artery_wall, TISSUE_Z, self._step_gain, TISSUE_ECHO,
-            c.seed, 0.2, 3.0, self._reverb, *self._scatter, src_re, src_im, mask,
+            self.phantom.params.artery_wall, TISSUE_Z, self._step_gain, self._echo,
+            c.seed, 0.2, 3.0, self._reverb, *self._scatter, 1.0 / SCATTER_CELL_M, src_re, src_im, mask, tissue,
         )
-        psf_power(src_re, src_im, self._axial_half, self._lateral_half, np.float32(self._psf_gain), self._tgc,
-                  self._row_scratch, power)
+        k = self._psf_rows
+        if self._aperture_coupling is None or not np.array_equal(coupled, self._aperture_coupling):
+            aperture_power(coupled, k.rx_half_px, k.tx_half_px, k.array_ext_px, self._n_reverb, self._aperture)
+            self._aperture_coupling = coupled.copy()
+        psf_power(src_re, src_im, k.axial, self._axial_span, k.lateral, self._lateral_span, k.pedestal_amp,
+                  k.pedestal_decay, self._row_gain2, self._aperture, self._row_scratch, out_re, out_im, power)
         image = np.empty((H, W), dtype=np.uint8)
         log_compress(power.view(np.int32), self._log2_table, c.dynamic_range, image)
-        self._last = BModeFrame(float(data.time), image, mask, coupled)
+        self._last = BModeFrame(float(data.time), image, mask, coupled, tissue)
         return self._last
 
     def read(self, data: mujoco.MjData) -> tuple[BModeFrame, bool]:

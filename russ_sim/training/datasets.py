@@ -28,6 +28,18 @@ DEFAULT_CACHE = Path(os.environ.get("RUSS_SIM_DATA", Path(tempfile.gettempdir())
 DATASET_VERSION = 1
 
 
+def bmode_renderer_digest() -> str:
+    """Digest of the B-mode renderer's code and PSF table: cached B-mode renders are
+    re-made when the images they hold would differ."""
+    import hashlib
+
+    sensors = Path(__file__).resolve().parents[1] / "sensors"
+    h = hashlib.sha256()
+    for name in ("ultrasound.py", "_bmode_kernel.py", "psf.py", "data/bmode_psf_simus.json"):
+        h.update((sensors / name).read_bytes())
+    return h.hexdigest()[:16]
+
+
 class ArmDataset(NamedTuple):
     inputs: np.ndarray  # (N, h, w, 3) uint8
     targets: np.ndarray  # (N, 2, h, w) uint8, coverage of arm / robot × 255
@@ -154,7 +166,7 @@ def render_bmode_dataset(n_sweeps: int, frames_per_sweep: int, seed: int, cache:
     probe_variants = tuple(tuple(v) for v in (probe_variants or PROBE_VARIANTS))
     meta = {"version": DATASET_VERSION, "kind": "bmode", "n_sweeps": int(n_sweeps),
             "frames_per_sweep": int(frames_per_sweep), "seed": int(seed),
-            "probe_variants": [list(v) for v in probe_variants]}
+            "probe_variants": [list(v) for v in probe_variants], "renderer": bmode_renderer_digest()}
     tag = "_".join(f"{s}-{dr:g}" for s, dr in probe_variants)
     folder = Path(cache) / f"bmode_s{n_sweeps}x{frames_per_sweep}_seed{seed}_probes{tag}"
     if not _cached(folder, meta):
