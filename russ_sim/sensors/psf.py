@@ -108,6 +108,12 @@ def pedestal_taps(eps: float, decay: float, half: int) -> np.ndarray:
     return eps * decay ** np.abs(np.arange(-half, half + 1, dtype=float))
 
 
+def _pedestal_reach(decay: float, half: int) -> int:
+    """Taps either side until the pedestal is −80 dB of its amplitude (just the main lobe's
+    without a decaying pedestal)."""
+    return half + (int(np.ceil(np.log(1e-4) / np.log(decay))) if 0 < decay < 1 else 0)
+
+
 def _full_lateral(sigma: float, eps: float, decay: float, reach: int) -> np.ndarray:
     return gaussian_taps(sigma, reach) + pedestal_taps(eps, decay, reach)
 
@@ -127,7 +133,7 @@ def lateral_kernel(offsets_px: np.ndarray, energy_db: np.ndarray, speckle_fwhm_p
     # an exponential tail beyond K = half: mean offset K + 1 + d²/(1 − d²)
     d2 = np.clip((m - half - 1) / (m - half), 1e-6, 0.995)
     decay = float(np.sqrt(d2))
-    reach = int(np.ceil(np.log(1e-4) / np.log(decay))) + half  # where the pedestal is −80 dB of ε
+    reach = _pedestal_reach(decay, half)
 
     def eps_for(sigma: float) -> float:
         def excess(eps: float) -> float:
@@ -146,7 +152,7 @@ def lateral_kernel(offsets_px: np.ndarray, energy_db: np.ndarray, speckle_fwhm_p
 def kernel_energy(axial: np.ndarray, lateral: np.ndarray, ped_amp: float, ped_decay: float) -> float:
     """Energy of the separable kernel: axial taps ⊗ (lateral taps + the pedestal ε·decay^|k|, all k)."""
     half = (len(lateral) - 1) // 2
-    reach = half + (int(np.ceil(np.log(1e-4) / np.log(ped_decay))) if 0 < ped_decay < 1 else 0)
+    reach = _pedestal_reach(ped_decay, half)
     full = np.zeros(2 * reach + 1)
     full[reach - half:reach + half + 1] = lateral
     if ped_amp > 0:
