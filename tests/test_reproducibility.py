@@ -59,15 +59,17 @@ img = np.clip(rng.rayleigh(60.0, (550, 375)), 0, 255)
 img[180:260, 120:220] *= 0.1  # a dark lumen-like patch
 img[:, :40] = 0.0  # uncoupled scanlines
 c = confidence_map(img.astype(np.uint8))
-print(hashlib.sha256(np.ascontiguousarray(c).tobytes()).hexdigest())
+from russ_sim.training.bmode_sweeps import BModeSweepRenderer
+frame = next(BModeSweepRenderer(((0, 60.0),)).sweep(np.random.default_rng(3), 1))
+print(hashlib.sha256(np.ascontiguousarray(c).tobytes()).hexdigest(), hashlib.sha256(frame.image.tobytes()).hexdigest())
 """
 
 
 @pytest.mark.slow
-def test_confidence_map_is_the_same_compiled_or_loaded_from_the_numba_cache(tmp_path):
+def test_sensors_are_the_same_compiled_or_loaded_from_the_numba_cache(tmp_path):
     """The first process on a machine compiles the kernels, later ones load them from
-    numba's disk cache: both must compute the same map, or a seed's episode would differ
-    between the first run after an install and the next."""
+    numba's disk cache: both must compute the same confidence map and B-mode frame, or a
+    seed's episode would differ between the first run after an install and the next."""
     import os
 
     env = dict(os.environ, NUMBA_CACHE_DIR=str(tmp_path / "numba"))

@@ -15,16 +15,19 @@ from numba import njit, prange
 _AIR, _SKIN, _MUSCLE, _WALL, _BLOOD = 0, 1, 3, 5, 6
 
 
-AMP_BITS = 16
-PHASE_BITS = 12
+GAUSS_BITS = 12
 
 
-def scatter_tables() -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """Lookup tables of a complex Gaussian scatterer (Box–Muller): Rayleigh amplitude
-    sqrt(−2 ln u) on 2^16 levels, and cos/sin of a uniform phase on 2^12 levels."""
-    u = (np.arange(1 << AMP_BITS) + 0.5) / (1 << AMP_BITS)
-    phase = 2 * np.pi * (np.arange(1 << PHASE_BITS) + 0.5) / (1 << PHASE_BITS)
-    return np.sqrt(-2.0 * np.log(u)), np.cos(phase), np.sin(phase)
+def gaussian_table() -> np.ndarray:
+    """(2^12,) float32: the standard normal's quantiles at (i + ½)/2^12, scaled to unit
+    variance. A scatterer's in-phase and quadrature parts are two entries picked by
+    disjoint bits of its hash: a complex Gaussian scatterer (Rayleigh envelope, uniform
+    phase) from 16 KB of table, small enough to stay in the core's cache under random
+    lookups (a finer amplitude table of 2^16 levels, 256–512 KB, does not)."""
+    from scipy.special import ndtri
+
+    q = ndtri((np.arange(1 << GAUSS_BITS) + 0.5) / (1 << GAUSS_BITS))
+    return (q / np.sqrt(np.mean(q**2))).astype(np.float32)
 
 
 @njit(cache=True, inline="always")
@@ -42,13 +45,16 @@ def _hash(ix, iy, iz, seed):
 def scanline_sources(
     face, beam, gap, coupled, depths, compression,
     ct, ct_origin, ct_spacing,
-    art_x0, art_dx, art_y, art_z, art_r, art_wall,
+    art_x0, art_dx, art_y, art_z, art_r, art_wall, art_box,
     tissue_z, tissue_step_gain, tissue_echo, seed, echo_scale, spec_scale, reverb,
-    amp_table, cos_table, sin_table, cell_inv,
-    src_re, src_im, mask, tissue,
+    gauss_table, cell_inv,
+    src_re, src_im, halo, mask, tissue,
 ):
-    """Complex echo sources (H, W) along every scanline, the lumen mask and the tissue label
-    of every pixel (0: air, or nothing imaged). cell_inv: 1 / the scatterer cell's size (m)."""
+    """Complex echo sources along every scanline, src[u, halo + v] (scanline-major, the
+    layout of psf_image), the lumen mask and the tissue label of every pixel (H, W) (0: air,
+    or nothing imaged). cell_inv: 1 / the scatterer cell's size (m).
+    art_box (n − 1, 4): per centreline segment the y and z bounds of its wall (artery_box):
+    points outside skip the interpolation, which is most of the image."""
     H = depths.shape[0]
     W = face.shape[0]
     nx, ny, nz = ct.shape
@@ -58,8 +64,8 @@ def scanline_sources(
     for u in prange(W):
         if not coupled[u]:
             for v in range(H):
-                src_re[v, u] = reverb[v]
-                src_im[v, u] = 0.0
+                src_re[u, halo + v] = reverb[v]
+                src_im[u, halo + v] = 0.0
                 mask[v, u] = False
                 tissue[v, u] = 0
             continue
@@ -82,10 +88,14 @@ def scanline_sources(
                 lab = _MUSCLE  # the voxelised vessel is replaced by the analytic one
             lumen = False
             t = (px - art_x0) * inv_art_dx
+            a = -1
             if lab != _AIR and 0.0 <= t <= n_art - 1:
                 a = int(t)
                 if a >= n_art - 1:
                     a = n_art - 2
+                if not (art_box[a, 0] < py < art_box[a, 1] and art_box[a, 2] < pz < art_box[a, 3]):
+                    a = -1
+            if a >= 0:
                 f = t - a
                 cy = art_y[a] + f * (art_y[a + 1] - art_y[a])
                 cz = art_z[a] + f * (art_z[a + 1] - art_z[a])
@@ -105,27 +115,37 @@ def scanline_sources(
                 started = True
                 lab_eff = lab
                 echo = tissue_echo[lab] * echo_scale
-            if blocked:
-                src_re[v, u] = 0.0
-                src_im[v, u] = 0.0
-                mask[v, u] = False
-                tissue[v, u] = 0
-                continue
+            if blocked:  # nothing below is imaged
+                for w in range(v, H):
+                    src_re[u, halo + w] = 0.0
+                    src_im[u, halo + w] = 0.0
+                    mask[w, u] = False
+                    tissue[w, u] = 0
+                break
             zc = tissue_z[lab_eff]
             refl = 0.0
-            if v > 0:
+            if v > 0 and zc != z_prev:  # same impedance: no reflection (skips a division)
                 rr = (zc - z_prev) / (zc + z_prev + 1e-12)
                 refl = min(rr * rr, 0.999)
             z_prev = zc
             gain *= (1.0 - refl) * tissue_step_gain[lab_eff]
             h = _hash(int(np.floor(px * cell_inv)), int(np.floor(py * cell_inv)), int(np.floor(pz * cell_inv)), seed)
-            amp = amp_table[int(h >> np.uint64(64 - 16))]
-            ph = int(h & np.uint64((1 << 12) - 1))
+            g_i = gauss_table[int(h >> np.uint64(64 - GAUSS_BITS))]
+            g_q = gauss_table[int((h >> np.uint64(64 - 2 * GAUSS_BITS)) & np.uint64((1 << GAUSS_BITS) - 1))]
             spec = np.sqrt(refl) * spec_scale if refl > 0.0 else 0.0
-            src_re[v, u] = (echo * amp * cos_table[ph] + spec) * gain
-            src_im[v, u] = echo * amp * sin_table[ph] * gain
+            src_re[u, halo + v] = (echo * g_i + spec) * gain
+            src_im[u, halo + v] = echo * g_q * gain
             mask[v, u] = lumen
             tissue[v, u] = lab
+
+
+def artery_box(y, z, r, wall):
+    """(n − 1, 4) y_lo, y_hi, z_lo, z_hi of each centreline segment's wall (radius r + wall),
+    widened by 0.1 µm: a point outside is outside the interpolated wall whatever the
+    rounding, so skipping the test changes no pixel."""
+    reach = np.maximum(r[:-1], r[1:]) + wall + 1e-7
+    return np.column_stack([np.minimum(y[:-1], y[1:]) - reach, np.maximum(y[:-1], y[1:]) + reach,
+                            np.minimum(z[:-1], z[1:]) - reach, np.maximum(z[:-1], z[1:]) + reach])
 
 
 MANTISSA_BITS = 10
@@ -137,86 +157,141 @@ def log2_mantissa_table() -> np.ndarray:
     return np.log2(m).astype(np.float32)
 
 
-@njit(cache=True, fastmath=True, parallel=True)  # output rows are independent
-def _axial_fir(a, taps, span, tmp):
-    """In place: a[v] ← Σ_k taps[v, k]·a[v + k − K] along axis 0 (zero outside), each output
-    row with its own taps (the PSF's depth dependence) over |k − K| ≤ span[v] (the rest
-    are negligible); taps: (H, 2K + 1); tmp: (≥ H, W)."""
-    H, W = a.shape
-    K = (taps.shape[1] - 1) // 2
-    for v in prange(H):
+BLOCK_ROWS = 32  # image rows per PSF block, the vectorised axis: a multiple of the SIMD width (8 or 16 floats)
+
+
+def padded_rows(height: int) -> int:
+    """Rows of the PSF pass's arrays: the image's, rounded up to whole blocks."""
+    return -(-height // BLOCK_ROWS) * BLOCK_ROWS
+
+
+def row_taps(taps: np.ndarray, span: np.ndarray, n_rows: int) -> np.ndarray:
+    """(2S + 1, n_rows) float32: the PSF pass's layout of per-row taps (H, 2K + 1) — tap
+    k − S of row v at [k, v], zero past the row's span (span (H,), S its largest) and on
+    the padding rows."""
+    H, n = taps.shape
+    K, S = (n - 1) // 2, int(span.max())
+    out = np.zeros((2 * S + 1, n_rows), np.float32)
+    for v in range(H):
+        out[S - span[v]:S + span[v] + 1, v] = taps[v, K - span[v]:K + span[v] + 1]
+    return out
+
+
+def padded(values: np.ndarray, n_rows: int) -> np.ndarray:
+    """(n_rows,) float32: per-row values, zero on the padding rows."""
+    out = np.zeros(n_rows, np.float32)
+    out[: len(values)] = values
+    return out
+
+
+@njit(cache=True, fastmath=True)
+def _psf_block(b, src_re, src_im, axial, lateral, ped_amp, ped_decay, row_gain2, aperture,
+               mantissa_log2, dynamic_range, image):
+    """Image rows [32·b, 32·b + 32) of psf_image. The block's intermediates are its own
+    arrays, laid out (column, row): the 32 rows are the vectorised axis."""
+    W = src_re.shape[0]
+    Kl = (lateral.shape[0] - 1) // 2
+    H = image.shape[0]
+    C = BLOCK_ROWS
+    v0 = max(np.int64(b), 0) * C  # provably ≥ 0: numba drops the negative-index wrap-around, loads vectorise
+    n = min(C, H - v0)
+    ax_re = np.zeros((W, C), np.float32)
+    ax_im = np.zeros((W, C), np.float32)
+    lat_re = np.empty((W, C), np.float32)
+    lat_im = np.empty((W, C), np.float32)
+    ped_re = np.empty((W, C), np.float32)
+    ped_im = np.empty((W, C), np.float32)
+    tap = np.empty(C, np.float32)
+    tap2 = np.empty(C, np.float32)
+    # axial, taps per output row: ax[u, r] = Σ_k axial[k, v0 + r]·src[u, v0 + r + k] (halo-padded)
+    for k in range(axial.shape[0]):
+        for r in range(C):
+            tap[r] = axial[k, v0 + r]
         for u in range(W):
-            tmp[v, u] = a[v, u]
-    for v in prange(H):
-        for u in range(W):
-            a[v, u] = np.float32(0.0)
-        for k in range(K - span[v], K + span[v] + 1):
-            j = v + k - K
-            if 0 <= j < H:
-                w = taps[v, k]
-                for u in range(W):
-                    a[v, u] += w * tmp[j, u]
-
-
-@njit(cache=True, fastmath=True, parallel=True)  # output rows are independent
-def _lateral_fir(src, taps, span, out):
-    """out[v, u] = Σ_k taps[v, k]·src[v, u + k − K] (zero outside the row), |k − K| ≤ span[v]:
-    one whole-row pass per tap pair, on the 2-D arrays (a per-row padded copy is 2× slower)."""
-    H, W = src.shape
-    K = (taps.shape[1] - 1) // 2
-    for v in prange(H):
-        c = taps[v, K]
-        for u in range(W):
-            out[v, u] = c * src[v, u]
-        for d in range(1, span[v] + 1):
-            wl = taps[v, K - d]
-            wr = taps[v, K + d]
-            for u in range(d, W):
-                out[v, u] += wl * src[v, u - d]
-            for u in range(W - d):
-                out[v, u] += wr * src[v, u + d]
-
-
-_PED_LANES = 16  # recursions run side by side: 8 rows × (real, imaginary)
-
-
-@njit(cache=True, fastmath=True, parallel=True)  # blocks of rows are independent
-def _lateral_pedestal(src_re, src_im, ped_amp, ped_decay, out_re, out_im):
-    """out[v, u] += ped_amp[v]·Σ_k ped_decay[v]^|k|·src[v, u + k] for the real and imaginary
-    parts: a forward and a backward one-pole recursion along each row (O(1) per pixel, any
-    reach). The recursion is serial along the row, so 8 rows' real and imaginary parts run
-    side by side on a transposed copy (vectorised across the lanes)."""
-    H, W = src_re.shape
-    rows = _PED_LANES // 2
-    n_blocks = (H + rows - 1) // rows
-    for b in prange(n_blocks):
-        v0 = b * rows
-        n = min(rows, H - v0)
-        buf = np.zeros((W, _PED_LANES), dtype=np.float32)
-        acc_f = np.empty((W, _PED_LANES), dtype=np.float32)
-        d = np.zeros(_PED_LANES, dtype=np.float32)
-        amp = np.zeros(_PED_LANES, dtype=np.float32)
+            for r in range(C):
+                ax_re[u, r] += tap[r] * src_re[u, v0 + k + r]
+                ax_im[u, r] += tap[r] * src_im[u, v0 + k + r]
+    # lateral main lobe: the centre tap, then each pair of taps d columns away (zero outside)
+    for r in range(C):
+        tap[r] = lateral[Kl, v0 + r]
+    for u in range(W):
+        for r in range(C):
+            lat_re[u, r] = tap[r] * ax_re[u, r]
+            lat_im[u, r] = tap[r] * ax_im[u, r]
+    for d in range(1, Kl + 1):
+        for r in range(C):
+            tap[r] = lateral[Kl - d, v0 + r]
+            tap2[r] = lateral[Kl + d, v0 + r]
+        for u in range(d, W):
+            for r in range(C):
+                lat_re[u, r] += tap[r] * ax_re[u - d, r]
+                lat_im[u, r] += tap[r] * ax_im[u - d, r]
+        for u in range(W - d):
+            for r in range(C):
+                lat_re[u, r] += tap2[r] * ax_re[u + d, r]
+                lat_im[u, r] += tap2[r] * ax_im[u + d, r]
+    # side-lobe pedestal amp·Σ_k decay^|k|·ax[u + k]: a forward and a backward one-pole
+    # recursion along the row (O(1) per pixel, any reach)
+    dec = np.empty(C, np.float32)
+    amp = np.empty(C, np.float32)
+    gain = np.empty(C, np.float32)
+    for r in range(C):
+        dec[r] = ped_decay[v0 + r]
+        amp[r] = ped_amp[v0 + r]
+        gain[r] = row_gain2[v0 + r]
+    acc_re = np.zeros(C, np.float32)
+    acc_im = np.zeros(C, np.float32)
+    for u in range(W):  # Σ_{k ≥ 0} decay^k ax[u − k]
+        for r in range(C):
+            acc_re[r] = ax_re[u, r] + dec[r] * acc_re[r]
+            acc_im[r] = ax_im[u, r] + dec[r] * acc_im[r]
+            ped_re[u, r] = acc_re[r]
+            ped_im[u, r] = acc_im[r]
+    acc_re[:] = 0.0
+    acc_im[:] = 0.0
+    for u in range(W - 1, -1, -1):  # + Σ_{k ≥ 1} decay^k ax[u + k]
+        for r in range(C):
+            ped_re[u, r] = amp[r] * (ped_re[u, r] + dec[r] * acc_re[r])
+            ped_im[u, r] = amp[r] * (ped_im[u, r] + dec[r] * acc_im[r])
+            acc_re[r] = ax_re[u, r] + dec[r] * acc_re[r]
+            acc_im[r] = ax_im[u, r] + dec[r] * acc_im[r]
+    for u in range(W):  # its own pass: the sum rounds as a separate add (no fused multiply-add)
+        for r in range(C):
+            lat_re[u, r] += ped_re[u, r]
+            lat_im[u, r] += ped_im[u, r]
+    # power × TGC × the apertures' coupled fraction, then log compression from the float32
+    # bit pattern: log2 x = exponent + log2(mantissa) (table), no log call per pixel
+    power = np.empty(C, np.float32)
+    bits = power.view(np.int32)
+    db_per_log2 = np.float32(10.0 * np.log10(2.0))
+    scale = np.float32(255.0 / dynamic_range)
+    dr = np.float32(dynamic_range)
+    shift = 23 - MANTISSA_BITS
+    for u in range(W):
+        for r in range(C):
+            power[r] = (lat_re[u, r] * lat_re[u, r] + lat_im[u, r] * lat_im[u, r]) * (gain[r] * aperture[u, v0 + r]) \
+                + np.float32(1e-30)
         for r in range(n):
-            d[2 * r] = d[2 * r + 1] = ped_decay[v0 + r]
-            amp[2 * r] = amp[2 * r + 1] = ped_amp[v0 + r]
-            for u in range(W):
-                buf[u, 2 * r] = src_re[v0 + r, u]
-                buf[u, 2 * r + 1] = src_im[v0 + r, u]
-        acc = np.zeros(_PED_LANES, dtype=np.float32)
-        for u in range(W):  # Σ_{k ≥ 0} d^k src[u − k]
-            for r in range(_PED_LANES):
-                acc[r] = buf[u, r] + d[r] * acc[r]
-                acc_f[u, r] = acc[r]
-        acc[:] = 0.0
-        for u in range(W - 1, -1, -1):  # + Σ_{k ≥ 1} d^k src[u + k]
-            for r in range(_PED_LANES):
-                acc_f[u, r] = amp[r] * (acc_f[u, r] + d[r] * acc[r])
-                acc[r] = buf[u, r] + d[r] * acc[r]
-        for r in range(n):
-            if amp[2 * r] > 0:
-                for u in range(W):
-                    out_re[v0 + r, u] += acc_f[u, 2 * r]
-                    out_im[v0 + r, u] += acc_f[u, 2 * r + 1]
+            e = np.float32(((bits[r] >> 23) & 0xFF) - 127)
+            l2 = e + mantissa_log2[(bits[r] >> shift) & ((1 << MANTISSA_BITS) - 1)]
+            val = (l2 * db_per_log2 + dr) * scale
+            image[v0 + r, u] = np.uint8(min(max(val, np.float32(0.0)), np.float32(255.0)))
+
+
+@njit(cache=True, parallel=True)  # blocks of rows are independent
+def psf_image(src_re, src_im, axial, lateral, ped_amp, ped_decay, row_gain2, aperture, mantissa_log2,
+              dynamic_range, image):
+    """image (H, W) uint8 = log-compressed |PSF ⊛ sources|² × gain over `dynamic_range` dB:
+    the baseband PSF separable per depth, axial taps per output row, then per row the
+    lateral main lobe and its side-lobe pedestal.
+    Scanline-major inputs, rows padded to whole blocks (padded_rows: Hp): src_re, src_im
+    (W, Sa + Hp + Sa), each scanline's sources at [Sa, Sa + H) with zeros around; axial
+    (2Sa + 1, Hp) and lateral (2Sl + 1, Hp) taps per row (row_taps); ped_amp, ped_decay,
+    row_gain2 (Hp,) (the pedestal, the TGC's power gain); aperture (W, Hp) the apertures'
+    coupled fraction (aperture_power, transposed); mantissa_log2: log2_mantissa_table()."""
+    for b in prange(axial.shape[1] // BLOCK_ROWS):
+        _psf_block(b, src_re, src_im, axial, lateral, ped_amp, ped_decay, row_gain2, aperture, mantissa_log2,
+                   dynamic_range, image)
 
 
 @njit(cache=True)
@@ -247,42 +322,3 @@ def aperture_power(coupled, rx_half, tx_half, ext, n_top, out):
             if v < n_top and not coupled[u]:
                 f = 1.0
             out[v, u] = f
-
-
-@njit(cache=True, fastmath=True, parallel=True)  # output rows are independent
-def psf_power(src_re, src_im, axial_taps, axial_span, lateral_taps, lateral_span, ped_amp, ped_decay, row_gain2,
-              aperture, tmp, out_re, out_im, power):
-    """power = |PSF ⊛ sources|² × gain: the baseband PSF separable per depth, axial taps
-    per output row, then per row the lateral main lobe and its side-lobe pedestal.
-    axial_taps (H, 2Ka + 1), lateral_taps (H, 2Kl + 1) and the half-widths that matter
-    (axial_span, lateral_span: (H,) int); ped_amp, ped_decay (H,); row_gain2: (H,) power
-    gain (TGC); aperture: (H, W) the apertures' coupled fraction (aperture_power); tmp:
-    (≥ H, W), out_re, out_im: (H, W) float32 scratch. src_re, src_im are overwritten."""
-    H, W = src_re.shape
-    _axial_fir(src_re, axial_taps, axial_span, tmp)
-    _axial_fir(src_im, axial_taps, axial_span, tmp)
-    _lateral_fir(src_re, lateral_taps, lateral_span, out_re)
-    _lateral_fir(src_im, lateral_taps, lateral_span, out_im)
-    _lateral_pedestal(src_re, src_im, ped_amp, ped_decay, out_re, out_im)
-    for v in prange(H):
-        g = row_gain2[v]
-        for u in range(W):
-            power[v, u] = (out_re[v, u] * out_re[v, u] + out_im[v, u] * out_im[v, u]) * (g * aperture[v, u]) + np.float32(1e-30)
-
-
-@njit(cache=True)
-def log_compress(power_bits, mantissa_log2, dynamic_range, out):
-    """out = uint8 of 10·log10(power) over `dynamic_range` dB, from the float32 bit pattern:
-    log2 x = exponent + log2(mantissa) (table), which avoids a log call per pixel."""
-    H, W = power_bits.shape
-    db_per_log2 = np.float32(10.0 * np.log10(2.0))
-    scale = np.float32(255.0 / dynamic_range)
-    dr = np.float32(dynamic_range)
-    shift = 23 - MANTISSA_BITS
-    for v in range(H):
-        for u in range(W):
-            b = power_bits[v, u]
-            e = np.float32(((b >> 23) & 0xFF) - 127)
-            l2 = e + mantissa_log2[(b >> shift) & ((1 << MANTISSA_BITS) - 1)]
-            val = (l2 * db_per_log2 + dr) * scale
-            out[v, u] = np.uint8(min(max(val, np.float32(0.0)), np.float32(255.0)))

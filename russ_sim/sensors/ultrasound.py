@@ -45,11 +45,14 @@ from russ_sim.phantom import ArmPhantom
 from russ_sim.phantom.files import LabelVolume, load_ct
 from russ_sim.sensors._bmode_kernel import (
     aperture_power,
+    artery_box,
+    gaussian_table,
     log2_mantissa_table,
-    log_compress,
-    psf_power,
+    padded,
+    padded_rows,
+    psf_image,
+    row_taps,
     scanline_sources,
-    scatter_tables,
 )
 from russ_sim.sensors.psf import (
     AXIAL_FWHM_RANGE_M,
@@ -171,6 +174,7 @@ class UltrasoundProbe:
         centre = self.phantom.artery_centerline(stations)
         self._art_x, self._art_y, self._art_z = stations, centre[:, 1], centre[:, 2]
         self._art_r = self.phantom.artery_radius(stations)
+        self._art_box = artery_box(self._art_y, self._art_z, self._art_r, self.phantom.params.artery_wall)
         self._art_xyz = np.column_stack([stations, centre[:, 1], centre[:, 2]])
         self._psf_rows = self._psf()
         self._axial_span, self._lateral_span = tap_spans(self._psf_rows.axial), tap_spans(self._psf_rows.lateral)
@@ -181,13 +185,20 @@ class UltrasoundProbe:
         self._compression = np.exp(-self.s / config.compression_depth)
         # Two-way attenuation over one pixel of depth, per tissue: 2·α·f·dz (dB).
         self._step_gain = 10 ** (-2 * TISSUE_ALPHA * (config.frequency / 1e6) * (self.dz * 100) / 20)
-        self._scatter = scatter_tables()
+        self._gauss = gaussian_table()
         self._log2_table = log2_mantissa_table()
-        self._scratch = tuple(np.empty((config.height, config.width), dtype=np.float32) for _ in range(5))
-        self._row_scratch = np.empty((config.height + 1, config.width), dtype=np.float32)
         self.tgc_db = self.tgc_preset_db(self.s)
-        self._row_gain2 = ((ECHO_GAIN * 10 ** (self.tgc_db / 20)) ** 2).astype(np.float32)
+        # The PSF pass works scanline-major on rows padded to whole blocks (psf_image);
+        # the sources carry a zero halo of the axial taps' reach above and below.
+        k, Hp = self._psf_rows, padded_rows(config.height)
+        self._psf_axial = row_taps(k.axial, self._axial_span, Hp)
+        self._psf_lateral = row_taps(k.lateral, self._lateral_span, Hp)
+        self._psf_ped_amp, self._psf_ped_decay = padded(k.pedestal_amp, Hp), padded(k.pedestal_decay, Hp)
+        self._row_gain2 = padded(((ECHO_GAIN * 10 ** (self.tgc_db / 20)) ** 2).astype(np.float32), Hp)
+        self._halo = int(self._axial_span.max())
+        self._sources = tuple(np.zeros((config.width, Hp + 2 * self._halo), dtype=np.float32) for _ in range(2))
         self._aperture = np.empty((config.height, config.width), dtype=np.float32)
+        self._aperture_t = np.zeros((config.width, Hp), dtype=np.float32)  # _aperture scanline-major
         self._aperture_coupling: np.ndarray | None = None  # the coupling _aperture was computed for
         # Face–air reverberation of an uncoupled scanline: decaying bright bands under the face.
         self._reverb = np.zeros(config.height)
@@ -317,24 +328,25 @@ class UltrasoundProbe:
         # squeezed (pressed in) or pulled up (bulge): the skin stays at the face, deep
         # anatomy keeps its true position (lookup depth s + gap·exp(−s/λ)).
         H, W = c.height, c.width
-        src_re, src_im, power, out_re, out_im = self._scratch  # reused every frame (float32: twice the SIMD width)
+        src_re, src_im = self._sources  # reused every frame (float32: twice the SIMD width)
         mask = np.empty((H, W), dtype=np.bool_)
         tissue = np.empty((H, W), dtype=np.uint8)
         scanline_sources(
             face, beam, np.clip(gap, -0.05, 0.05), coupled, self.s, self._compression,
             self.ct.labels, self.ct.origin, self.ct.spacing,
             float(self._art_x[0]), float(self._art_x[1] - self._art_x[0]), self._art_y, self._art_z, self._art_r,
-            self.phantom.params.artery_wall, TISSUE_Z, self._step_gain, self._echo,
-            c.seed, 0.2, 3.0, self._reverb, *self._scatter, 1.0 / SCATTER_CELL_M, src_re, src_im, mask, tissue,
+            self.phantom.params.artery_wall, self._art_box, TISSUE_Z, self._step_gain, self._echo,
+            c.seed, 0.2, 3.0, self._reverb, self._gauss, 1.0 / SCATTER_CELL_M, src_re, src_im, self._halo,
+            mask, tissue,
         )
         k = self._psf_rows
         if self._aperture_coupling is None or not np.array_equal(coupled, self._aperture_coupling):
             aperture_power(coupled, k.rx_half_px, k.tx_half_px, k.array_ext_px, self._n_reverb, self._aperture)
+            self._aperture_t[:, :H] = self._aperture.T
             self._aperture_coupling = coupled.copy()
-        psf_power(src_re, src_im, k.axial, self._axial_span, k.lateral, self._lateral_span, k.pedestal_amp,
-                  k.pedestal_decay, self._row_gain2, self._aperture, self._row_scratch, out_re, out_im, power)
         image = np.empty((H, W), dtype=np.uint8)
-        log_compress(power.view(np.int32), self._log2_table, c.dynamic_range, image)
+        psf_image(src_re, src_im, self._psf_axial, self._psf_lateral, self._psf_ped_amp, self._psf_ped_decay,
+                  self._row_gain2, self._aperture_t, self._log2_table, c.dynamic_range, image)
         self._last = BModeFrame(float(data.time), image, mask, coupled, tissue)
         return self._last
 
