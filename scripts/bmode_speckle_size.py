@@ -1,9 +1,11 @@
 """The twin's B-mode against its physics reference: the probe pressed at 5 N above the
 artery, speckle size (russ_sim.sensors.speckle) in blocks of muscle 3 mm deep at increasing
 depth beside the SIMUS figures the PSF is calibrated to, the mean muscle level over depth
-under the TGC preset (no bone or lumen above), and the lumen's haze.
+under the TGC preset (no bone or lumen above), and the lumen's haze. Speckle sizes are the
+mean over scatterer seeds 0..N−1 (one 3 mm block of one frame is a few hundred speckles:
+its estimate scatters by ~10 %); level and lumen are seed 0's.
 
-    python scripts/bmode_speckle_size.py [--x -0.12]
+    python scripts/bmode_speckle_size.py [--x -0.12] [--seeds 4]
 """
 
 import argparse
@@ -28,7 +30,10 @@ EDGE_PX = 60  # columns left out at each side: the aperture's edge fall-off
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--x", type=float, default=-0.12, help="phantom x of the station (m; upper arm: -0.12)")
+    ap.add_argument("--seeds", type=int, default=4, help="scatterer seeds to average the speckle size over (>= 1)")
     args = ap.parse_args()
+    if args.seeds < 1:
+        ap.error("--seeds must be >= 1")
     m = build_model()
     d = mujoco.MjData(m)
     reset_to_home(m, d)
@@ -40,7 +45,8 @@ def main() -> None:
     approach(loop, point, q, 5.0)
     loop.step(Target(point, q, 5.0), n_control=100)
     cfg = UltrasoundConfig()
-    f = UltrasoundProbe(m, cfg).render(d)
+    frames = [UltrasoundProbe(m, UltrasoundConfig(seed=k)).render(d) for k in range(args.seeds)]
+    f = frames[0]
     px = cfg.depth / cfg.height
     pts = load_reference()["point_targets"]
     ref_d = [p["peak_depth_m"] for p in pts]
@@ -48,7 +54,7 @@ def main() -> None:
     clear = (np.cumsum(f.tissue == BONE, axis=0) == 0) & (np.cumsum(f.vessel_mask, axis=0) == 0)
     inner = np.where(clear, f.tissue, 0)
     inner[:, :EDGE_PX] = inner[:, -EDGE_PX:] = 0
-    print("depth    twin axial / lateral    SIMUS axial / lateral (mm)")
+    print(f"depth    twin axial / lateral ({args.seeds} seeds)    SIMUS axial / lateral (mm)")
     for depth in np.arange(0.005, 0.0501, 0.005):
         rows = slice(int(round((depth - 0.0015) / px)), int(round((depth + 0.0015) / px)))
         cols = uniform_columns(inner, MUSCLE, rows)
@@ -57,8 +63,9 @@ def main() -> None:
         if cols.stop - cols.start < 60:
             print(f"{1e3 * depth:4.0f} mm   (no block of muscle)       {ra:.3f} / {rl:.3f}")
             continue
-        s = speckle_size(envelope_from_bmode(f.image[rows, cols], cfg.dynamic_range), (px, px))
-        print(f"{1e3 * depth:4.0f} mm   {1e3 * s.axial:.3f} / {1e3 * s.lateral:.3f} ({cols.stop - cols.start:3d} cols)   "
+        sizes = [speckle_size(envelope_from_bmode(g.image[rows, cols], cfg.dynamic_range), (px, px)) for g in frames]
+        axial, lateral = np.mean([z.axial for z in sizes]), np.mean([z.lateral for z in sizes])
+        print(f"{1e3 * depth:4.0f} mm   {1e3 * axial:.3f} / {1e3 * lateral:.3f} ({cols.stop - cols.start:3d} cols)   "
               f"{ra:.3f} / {rl:.3f}")
     t = f.tissue
     ok = (t == MUSCLE) & (np.cumsum(t == BONE, axis=0) == 0) & (np.cumsum(f.vessel_mask, axis=0) == 0)

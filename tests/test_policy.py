@@ -24,7 +24,7 @@ class GroundTruthGuard(dict):
         return super().get(key, default)
 
 
-FINE_FLOOR_MM = 0.1
+FINE_FLOOR_MM = 0.2  # two frames' vessel centroids, each off by up to ~0.1 mm (see below)
 
 
 def _config(case, **kw):
@@ -63,9 +63,10 @@ def test_episode_with_a_random_move(seed, case, monkeypatch):
     # registration alone, below no compensation. The fine adjustment reads one frame's
     # vessel centroid each side of the junction (the vessel drifts across the image from
     # frame to frame: averaging neighbours made it 4–20× worse, measured), so its own floor
-    # is that centroid's wobble, ~0.03–0.07 mm: where registration alone already leaves
-    # less than FINE_FLOOR_MM (0.04–0.23 mm over these seeds), fine only has to stay under
-    # the floor.
+    # is the error of those two centroids: p90 0.09 mm per frame (`russ-sim eval-bmode`),
+    # so up to ~0.2 mm between two frames (the ideal-profile stitching sweep: fine
+    # 0.08 ± 0.04 mm, max 0.15 mm). Where registration alone already leaves less than
+    # FINE_FLOOR_MM, fine only has to stay under the floor.
     g = s["stitch_gap_mm"]
     assert g["registration"] < g["none"], g
     assert g["fine"] < max(g["registration"], FINE_FLOOR_MM), g

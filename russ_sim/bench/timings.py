@@ -229,6 +229,18 @@ def _quat_to_mat(q):
     return _mat(q)
 
 
+def cpu_model() -> str:
+    """The CPU's model name (Linux: /proc/cpuinfo), else what platform reports."""
+    try:
+        with open("/proc/cpuinfo") as f:
+            for line in f:
+                if line.startswith("model name"):
+                    return line.split(":", 1)[1].strip()
+    except OSError:
+        pass
+    return platform.processor() or "unknown"
+
+
 def write_bench(path: Path, repeats: int = 10, episode_s: float = 20.0) -> dict:
     import mujoco
     import torch
@@ -245,7 +257,7 @@ def write_bench(path: Path, repeats: int = 10, episode_s: float = 20.0) -> dict:
         "settings": {"repeats": repeats, "torch_threads": 1, "numba_threads": 1, "camera": "512x384", "bmode": "375x550",
                      "inference": str(inference_dtype()).removeprefix("torch."),
                      "confidence_tol": __import__("russ_sim.sensors.confidence", fromlist=["TOL"]).TOL},
-        "machine": {"cpu_count": os.cpu_count(), "platform": platform.platform(), "python": platform.python_version(),
+        "machine": {"cpu": cpu_model(), "cpu_count": os.cpu_count(), "platform": platform.platform(), "python": platform.python_version(),
                     "mujoco": mujoco.__version__, "torch": torch.__version__,
                     "load_average_1min": os.getloadavg()[0]},
     }
