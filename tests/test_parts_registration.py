@@ -9,7 +9,7 @@ from scipy.spatial.transform import Rotation
 from russ_sim.phantom import ArmPhantom
 from russ_sim.phantom.articulation import Articulation, Elbow
 from russ_sim.registration import skin_template
-from russ_sim.registration.parts import FOREARM, UPPER_ARM, PartsConfig, joint_angles, register_parts
+from russ_sim.registration.parts import FOREARM, UPPER_ARM, PartsConfig, _about_joint, joint_angles, register_parts
 
 PH = ArmPhantom()
 ELBOW = Elbow(PH)
@@ -44,17 +44,18 @@ def _error(T_est: np.ndarray, T_true: np.ndarray, pts: np.ndarray) -> float:
     return float(np.linalg.norm(a - b, axis=1).max())
 
 
-@pytest.mark.parametrize("flexion, rotation, seed, anchor", [
+@pytest.mark.parametrize("flexion, rotation, seed, init_on", [
     (30.0, 0.0, 0, "upper"), (20.0, 25.0, 1, "upper"), (30.0, -20.0, 2, "forearm"),
 ])
-def test_parts_are_split_and_registered_and_the_joint_angles_recovered(flexion, rotation, seed, anchor):
+def test_parts_are_split_and_registered_and_the_joint_angles_recovered(flexion, rotation, seed, init_on):
     art = Articulation(flexion, rotation)
     T_board = _board_move(seed)
     target, true_parts = _observed(art, T_board, seed)
     tmpl = skin_template(8000)
     T_fore = T_board @ ELBOW.forearm_transform(art)
-    # the whole arm's registration after the move fits one part: the board's move, or the forearm's
-    init = (T_board if anchor == "upper" else T_fore).copy()
+    # the whole arm's registration after the move fits one part: the board's move, or the
+    # forearm's (either part may then fit better from it and become the anchor)
+    init = (T_board if init_on == "upper" else T_fore).copy()
     init[:3, 3] += [0.002, -0.001, 0.001]  # and is off by a few mm
     res = register_parts(tmpl.points, ELBOW.part(tmpl.points), JOINT, target, init)
     assert res.success, res.reason
@@ -66,15 +67,23 @@ def test_parts_are_split_and_registered_and_the_joint_angles_recovered(flexion, 
     fore = tmpl.points[(ELBOW.part(tmpl.points) == FOREARM) & (tmpl.points[:, 0] > 0.03)]
     assert _error(res.T[UPPER_ARM], T_board, upper) < 0.002
     assert _error(res.T[FOREARM], T_fore, fore) < 0.002
-    flex, rot = joint_angles(res.T[UPPER_ARM], res.T[FOREARM], JOINT)
-    assert (flex, rot) == pytest.approx((res.flexion_deg, res.rotation_deg))
-    assert flex == pytest.approx(flexion, abs=1.0) and rot == pytest.approx(rotation, abs=2.0)
+    assert res.flexion_deg == pytest.approx(flexion, abs=1.0) and res.rotation_deg == pytest.approx(rotation, abs=2.0)
+    assert np.isfinite(res.rmse).all() and (res.rmse < 0.001).all()  # 0.5 mm noise: the residual of the returned poses
 
 
 def test_joint_angles_invert_the_joints_rotation():
     art = Articulation(25.0, -35.0)
     T_up = _board_move(4)
     assert joint_angles(T_up, T_up @ ELBOW.forearm_transform(art), JOINT) == pytest.approx((25.0, -35.0))
+    # in a joint frame with rotated axes too
+    joint = np.eye(4)
+    joint[:3, :3] = Rotation.from_euler("zyx", [30.0, -20.0, 10.0], degrees=True).as_matrix()
+    joint[:3, 3] = [0.01, -0.02, 0.03]
+    for th, ps in ((25.0, -35.0), (-40.0, 70.0), (5.0, 0.0)):
+        assert joint_angles(T_up, T_up @ _about_joint(joint, th, ps), joint) == pytest.approx((th, ps))
+        # the joint's centre stays where it is
+        moved = _about_joint(joint, th, ps) @ np.append(joint[:3, 3], 1.0)
+        assert moved[:3] == pytest.approx(joint[:3, 3])
 
 
 def test_bad_parts_input_names_what_is_valid():

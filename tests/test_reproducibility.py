@@ -60,8 +60,11 @@ img[180:260, 120:220] *= 0.1  # a dark lumen-like patch
 img[:, :40] = 0.0  # uncoupled scanlines
 c = confidence_map(img.astype(np.uint8))
 from russ_sim.training.bmode_sweeps import BModeSweepRenderer
-frame = next(BModeSweepRenderer(((0, 60.0),)).sweep(np.random.default_rng(3), 1))
-print(hashlib.sha256(np.ascontiguousarray(c).tobytes()).hexdigest(), hashlib.sha256(frame.image.tobytes()).hexdigest())
+r, h = BModeSweepRenderer(((0, 60.0), (1, 55.0))), hashlib.sha256()
+for seed in range(4):  # 48 frames: a rounding that differs moves ~1 pixel in 5 frames
+    for frame in r.sweep(np.random.default_rng(seed), 12):
+        h.update(frame.image.tobytes())
+print(hashlib.sha256(np.ascontiguousarray(c).tobytes()).hexdigest(), h.hexdigest())
 """
 
 

@@ -10,7 +10,7 @@ p of {ph} to
 J: the elbow's centre, on the humerus's axis at the elbow station x_e; θ: flexion (the
 forearm rises off the board, the artery on the inner side of the bend, as the brachial
 artery runs in front of the elbow); ψ: forearm rotation about its long axis (positive
-turns the top towards +y); h: the blend's half-width. The upper arm (w = 0) stays, the
+turns the top towards −y); h: the blend's half-width. The upper arm (w = 0) stays, the
 forearm (w = 1) moves rigidly, and the tissue over the elbow bends between them, so every
 curve of the rest arm — the artery's centreline among them — stays continuous and smooth.
 

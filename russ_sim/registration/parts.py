@@ -14,9 +14,9 @@ The observed cloud knows nothing. `register_parts` finds each part's pose in it:
    refined by ICP on its own points.
 
 The tissue over the elbow bends between the parts and fits neither rigidly: the
-template's points within `blend` of the elbow take no part in the fits (Open3D's
-point-to-plane ICP does them). Hand-written: no maintained library registers articulated
-clouds to a labelled template.
+template's points within `blend` of the elbow take no part in the fits. The fits are
+Open3D's point-to-plane ICP; the part logic around them is hand-written, since no
+maintained library registers articulated clouds to a labelled template.
 """
 
 from __future__ import annotations
@@ -28,7 +28,7 @@ import numpy as np
 import open3d as o3d
 from scipy.spatial import cKDTree
 
-from russ_sim.registration.align import RegistrationConfig, as_points, estimate_normals, icp, to_cloud
+from russ_sim.registration.align import RegistrationConfig, _plane_residual, as_points, estimate_normals, icp, to_cloud
 
 UPPER_ARM, FOREARM = 0, 1
 
@@ -89,8 +89,9 @@ def _about_joint(joint: np.ndarray, flexion_deg: float, rotation_deg: float) -> 
 
 
 def joint_angles(T_upper: np.ndarray, T_fore: np.ndarray, joint: np.ndarray) -> tuple[float, float]:
-    """(flexion, rotation) in degrees of the forearm's pose against the upper arm's:
-    T_upper⁻¹·T_fore = joint·R_y(−flexion)·R_x(rotation)·joint⁻¹ (its closest such form)."""
+    """(flexion, rotation) in degrees of the forearm's pose against the upper arm's,
+    read from T_upper⁻¹·T_fore = joint·R_y(−flexion)·R_x(rotation)·joint⁻¹ (exact when the
+    relative pose has that form; otherwise the angles its first column and second row give)."""
     rel = np.linalg.inv(joint) @ np.linalg.inv(T_upper) @ T_fore @ joint
     R = rel[:3, :3]  # R_y(−θ)·R_x(ψ) = [[cθ, −sθ·sψ, −sθ·cψ], [0, cψ, −sψ], [sθ, cθ·sψ, cθ·cψ]]
     return float(np.degrees(np.arctan2(R[2, 0], R[0, 0]))), float(np.degrees(np.arctan2(-R[1, 2], R[1, 1])))
@@ -150,26 +151,26 @@ def register_parts(
     T[anchor] = fits[anchor][0]
 
     # the other part about the anchor's elbow: T_other = T_anchor · about(joint, ±θ, ±ψ)
-    sign = 1.0 if other == FOREARM else -1.0  # the upper arm turns by the inverse
+    invert = other == UPPER_ARM  # the upper arm turns by the inverse
     best, best_score = None, -1.0
     for th in np.arange(-config.flexion_deg, config.flexion_deg + 1e-9, config.step_deg):
         for ps in np.arange(-config.rotation_deg, config.rotation_deg + 1e-9, config.step_deg):
             rel = _about_joint(joint, th, ps)
-            Th = T[anchor] @ (rel if sign > 0 else np.linalg.inv(rel))
+            Th = T[anchor] @ (np.linalg.inv(rel) if invert else rel)
             score = _landed(part_pts[other], Th, tree, config.reach)
             if score > best_score:
                 best, best_score = Th, score
     T[other] = _fit(part_pts[other], cloud, best, config.icp)[0]
 
     labels = np.full(len(tgt), -1)
-    for _ in range(config.refinements + 1):
+    for i in range(config.refinements + 1):
         dist = []
         for k in (UPPER_ARM, FOREARM):  # nearest placed template point of each part (the blend included)
             placed = src[parts == k] @ T[k][:3, :3].T + T[k][:3, 3]
             dist.append(cKDTree(placed).query(tgt)[0])
         dist = np.stack(dist)
         labels = np.where(dist.min(axis=0) <= config.reach, np.argmin(dist, axis=0), -1)
-        if _ == config.refinements:
+        if i == config.refinements:
             break
         for k in (UPPER_ARM, FOREARM):
             own = tgt[labels == k]
@@ -182,10 +183,11 @@ def register_parts(
     for k in (UPPER_ARM, FOREARM):
         own = tgt[labels == k]
         fitness[k] = _landed(part_pts[k], T[k], cKDTree(own), config.reach) if len(own) else 0.0
-        if len(own) >= 100:
+        if len(own) >= 100:  # the residual of the returned pose (no further fit)
             sub = to_cloud(own)
             estimate_normals(sub, config.icp.normal_radius, viewpoint)
-            rmse[k] = _fit(part_pts[k], sub, T[k], config.icp)[1]
+            rmse[k] = _plane_residual(part_pts[k], own, np.asarray(sub.normals), T[k], config.icp.icp_distances[-1],
+                                      cKDTree(own))[0]
         else:
             rmse[k] = np.inf
     flex, rot = joint_angles(T[UPPER_ARM], T[FOREARM], joint)

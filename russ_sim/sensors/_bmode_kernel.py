@@ -22,8 +22,8 @@ def gaussian_table() -> np.ndarray:
     """(2^12,) float32: the standard normal's quantiles at (i + ½)/2^12, scaled to unit
     variance. A scatterer's in-phase and quadrature parts are two entries picked by
     disjoint bits of its hash: a complex Gaussian scatterer (Rayleigh envelope, uniform
-    phase) from 16 KB of table, small enough to stay in the core's cache under random
-    lookups (a finer amplitude table of 2^16 levels, 256–512 KB, does not)."""
+    phase) from 16 KB of table, small enough to stay in a core's L1/L2 cache under the
+    random lookups of every pixel."""
     from scipy.special import ndtri
 
     q = ndtri((np.arange(1 << GAUSS_BITS) + 0.5) / (1 << GAUSS_BITS))
@@ -51,8 +51,9 @@ def scanline_sources(
     src_re, src_im, halo, mask, tissue,
 ):
     """Complex echo sources along every scanline, src[u, halo + v] (scanline-major, the
-    layout of psf_image), the lumen mask and the tissue label of every pixel (H, W) (0: air,
-    or nothing imaged). cell_inv: 1 / the scatterer cell's size (m).
+    layout of psf_image; only rows [halo, halo + H) are written, the caller keeps the rest
+    zero), the lumen mask and the tissue label of every pixel (H, W) (0: air, or nothing
+    imaged). cell_inv: 1 / the scatterer cell's size (m).
     art_box (n − 1, 4): per centreline segment the y and z bounds of its wall (artery_box):
     points outside skip the interpolation, which is most of the image."""
     H = depths.shape[0]
@@ -184,11 +185,14 @@ def padded(values: np.ndarray, n_rows: int) -> np.ndarray:
     return out
 
 
-@njit(cache=True, fastmath=True)
+# No fastmath: under it numba's cached code and a fresh compile fuse multiply-adds differently
+# (a pixel in ~10^6 moved a grey level), so an image would depend on the disk cache.
+@njit(cache=True)
 def _psf_block(b, src_re, src_im, axial, lateral, ped_amp, ped_decay, row_gain2, aperture,
                mantissa_log2, dynamic_range, image):
-    """Image rows [32·b, 32·b + 32) of psf_image. The block's intermediates are its own
-    arrays, laid out (column, row): the 32 rows are the vectorised axis."""
+    """Image rows [BLOCK_ROWS·b, BLOCK_ROWS·(b + 1)) ∩ [0, H) of psf_image. The block's
+    intermediates are its own arrays, laid out (column, row): the rows are the vectorised
+    axis."""
     W = src_re.shape[0]
     Kl = (lateral.shape[0] - 1) // 2
     H = image.shape[0]
@@ -278,6 +282,22 @@ def _psf_block(b, src_re, src_im, axial, lateral, ped_amp, ped_decay, row_gain2,
             image[v0 + r, u] = np.uint8(min(max(val, np.float32(0.0)), np.float32(255.0)))
 
 
+def check_psf_layout(src_re, src_im, axial, lateral, ped_amp, ped_decay, row_gain2, aperture, image) -> None:
+    """Raise ValueError unless the arrays have psf_image's layout (numba does not check
+    bounds: a mismatch would read past the arrays)."""
+    W, H = image.shape[1], image.shape[0]
+    Hp = axial.shape[1]
+    want = {"src_re": (W, Hp + axial.shape[0] - 1), "src_im": (W, Hp + axial.shape[0] - 1), "lateral": (lateral.shape[0], Hp),
+            "ped_amp": (Hp,), "ped_decay": (Hp,), "row_gain2": (Hp,), "aperture": (W, Hp)}
+    got = {"src_re": src_re.shape, "src_im": src_im.shape, "lateral": lateral.shape, "ped_amp": ped_amp.shape,
+           "ped_decay": ped_decay.shape, "row_gain2": row_gain2.shape, "aperture": aperture.shape}
+    bad = [f"{k} {got[k]} (want {v})" for k, v in want.items() if tuple(got[k]) != v]
+    if Hp % BLOCK_ROWS or Hp < H or axial.shape[0] % 2 == 0 or lateral.shape[0] % 2 == 0:
+        bad.append(f"taps {axial.shape} / {lateral.shape}: odd tap counts and whole blocks of {BLOCK_ROWS} rows >= {H}")
+    if bad:
+        raise ValueError("psf_image layout: " + "; ".join(bad))
+
+
 @njit(cache=True, parallel=True)  # blocks of rows are independent
 def psf_image(src_re, src_im, axial, lateral, ped_amp, ped_decay, row_gain2, aperture, mantissa_log2,
               dynamic_range, image):
@@ -288,7 +308,8 @@ def psf_image(src_re, src_im, axial, lateral, ped_amp, ped_decay, row_gain2, ape
     (W, Sa + Hp + Sa), each scanline's sources at [Sa, Sa + H) with zeros around; axial
     (2Sa + 1, Hp) and lateral (2Sl + 1, Hp) taps per row (row_taps); ped_amp, ped_decay,
     row_gain2 (Hp,) (the pedestal, the TGC's power gain); aperture (W, Hp) the apertures'
-    coupled fraction (aperture_power, transposed); mantissa_log2: log2_mantissa_table()."""
+    coupled fraction (aperture_power, transposed); mantissa_log2: log2_mantissa_table().
+    No bounds are checked here: check_psf_layout checks the shapes once."""
     for b in prange(axial.shape[1] // BLOCK_ROWS):
         _psf_block(b, src_re, src_im, axial, lateral, ped_amp, ped_decay, row_gain2, aperture, mantissa_log2,
                    dynamic_range, image)

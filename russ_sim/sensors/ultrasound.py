@@ -46,6 +46,7 @@ from russ_sim.phantom.files import LabelVolume, load_ct
 from russ_sim.sensors._bmode_kernel import (
     aperture_power,
     artery_box,
+    check_psf_layout,
     gaussian_table,
     log2_mantissa_table,
     padded,
@@ -199,6 +200,8 @@ class UltrasoundProbe:
         self._sources = tuple(np.zeros((config.width, Hp + 2 * self._halo), dtype=np.float32) for _ in range(2))
         self._aperture = np.empty((config.height, config.width), dtype=np.float32)
         self._aperture_t = np.zeros((config.width, Hp), dtype=np.float32)  # _aperture scanline-major
+        check_psf_layout(*self._sources, self._psf_axial, self._psf_lateral, self._psf_ped_amp, self._psf_ped_decay,
+                         self._row_gain2, self._aperture_t, np.empty((config.height, config.width), np.uint8))
         self._aperture_coupling: np.ndarray | None = None  # the coupling _aperture was computed for
         # Face–air reverberation of an uncoupled scanline: decaying bright bands under the face.
         self._reverb = np.zeros(config.height)
