@@ -4,7 +4,7 @@ import numpy as np
 import pytest
 from scipy.spatial.transform import Rotation
 
-from russ_sim.phantom import ArmPhantom
+from russ_sim.phantom import LABELS, ArmPhantom
 from russ_sim.phantom.articulation import (
     BLEND_HALF_WIDTH,
     FLEXION_MAX_DEG,
@@ -42,9 +42,18 @@ def _rigid(art: Articulation) -> np.ndarray:
 
 
 def test_the_elbow_is_on_the_humerus_axis_at_the_elbow_station():
-    x = np.array([PH.params.elbow_x])
-    _, yb, zb, _ = PH.bones(x)[0]
-    assert ELBOW.centre == pytest.approx([PH.params.elbow_x, yb[0], zb[0]])
+    """Against the generated CT: the humerus's bone voxels just proximal of the elbow (the
+    forearm's bones begin 10 mm before it) are centred on the elbow's centre."""
+    from russ_sim.phantom.files import load_ct
+
+    ct = load_ct()
+    x = PH.params.elbow_x - 0.015
+    i = int(round((x - ct.origin[0]) / ct.spacing))
+    j, k = np.nonzero(ct.labels[i] == LABELS["bone"])
+    assert len(j) > 50
+    centroid = ct.origin[1:] + np.array([j.mean(), k.mean()]) * ct.spacing
+    assert ELBOW.centre[0] == PH.params.elbow_x
+    assert centroid == pytest.approx(ELBOW.centre[1:], abs=1e-3)  # two voxels: the arm tapers over the 15 mm
 
 
 @pytest.mark.parametrize("flexion, rotation", [(30.0, 0.0), (0.0, 25.0), (20.0, -40.0), (40.0, 80.0)])
