@@ -30,6 +30,9 @@ MASK_BACKENDS = ("learned", "threshold", "oracle")
 # "global" = the paper's rule, one Dice of the whole mask of single frames
 TRIGGER_MODES = ("segments", "global")
 MOVE_CASES = (1, 2)  # paper Sec. IV: 1 = robot leaves the camera view, 2 = robot stays in contact
+# What a move does: the paper's rigid move of the phantom with its board; elbow flexion or
+# forearm rotation, the board still; or all three (russ_sim/envs/moves.py)
+MOVE_KINDS = ("rigid", "flexion", "rotation", "combined")
 REWARD_TERMS = ("visibility", "progress", "force", "safety")
 # The highest force applied in robotic ultrasound exams found by the systematic review
 # Sensors 25(11):3415, 2025 (26 studies, abdominal exams): no task may allow more contact force.
@@ -55,6 +58,9 @@ class TaskConfig:
     move_rotation_deg: float = 80.0  # |yaw| drawn uniformly up to this
     move_min_gap_s: float = 12.0  # between the starts of two moves (time to stop, register, resume)
     move_case: int = 1
+    move_kind: str = "rigid"
+    move_flexion_deg: tuple[float, float] = (10.0, 30.0)  # elbow flexion after a move, uniform in this range
+    move_forearm_rotation_deg: tuple[float, float] = (10.0, 30.0)  # |pronation or supination| after a move
     initial_jitter_m: float = 0.0  # uniform ± of the phantom's start position (x, y)
     initial_jitter_deg: float = 0.0
     start_parked: bool = True  # robot starts leaned back out of the camera's view (else at `home`)
@@ -295,6 +301,11 @@ RULES: dict[str, Rule] = {
     "move_rotation_deg": number(0, 180, unit="deg"),
     "move_min_gap_s": number(0, lo_open=True, unit="s"),
     "move_case": one_of(MOVE_CASES, "1: robot out of view, 2: in contact"),
+    "move_kind": one_of(MOVE_KINDS, "rigid: the board moves; flexion / rotation: the elbow bends or the forearm "
+                        "turns, the board still; combined: all three"),
+    "move_flexion_deg": pair(0.0, 40.0, unit="deg", why="the elbow's range is 0-150 deg (AAOS 1965); the twin's "
+                             "skin blend stays fold-free to 40"),
+    "move_forearm_rotation_deg": pair(0.0, 80.0, unit="deg", why="80 deg of pronation and of supination (AAOS 1965)"),
     "initial_jitter_m": number(0, 0.1, unit="m", why="a placement jitter, below the paper's 110 x 140 mm moves"),
     "initial_jitter_deg": number(0, 180, unit="deg"),
     "start_parked": flag(),

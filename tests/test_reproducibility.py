@@ -64,6 +64,23 @@ r, h = BModeSweepRenderer(((0, 60.0), (1, 55.0))), hashlib.sha256()
 for seed in range(4):  # 48 frames: a rounding that differs moves ~1 pixel in 5 frames
     for frame in r.sweep(np.random.default_rng(seed), 12):
         h.update(frame.image.tobytes())
+# a bent arm: B-mode frames over the elbow (pixels mapped back to rest) and the cut heightfields
+import mujoco
+from russ_sim.phantom.articulation import Articulation
+from russ_sim.scene import SceneConfig, build_model, reset_to_home
+from russ_sim.scene.articulated import ArmJoint, CutHeightfields, forearm_mocap_pose
+from russ_sim.sensors.ultrasound import UltrasoundProbe
+m = build_model(SceneConfig(articulated=True)); d = mujoco.MjData(m); reset_to_home(m, d)
+d.mocap_pos[1], d.mocap_quat[1] = forearm_mocap_pose(d.mocap_pos[0], d.mocap_quat[0],
+                                                     ArmJoint().elbow.forearm_transform(Articulation(25.0, -15.0)))
+mujoco.mj_forward(m, d)
+CutHeightfields(m).update(d)
+h.update(m.hfield_data.tobytes())
+probe, site, R = UltrasoundProbe(m), m.site("probe").id, d.xmat[m.body("phantom").id].reshape(3, 3)
+for x in np.linspace(-0.02, 0.02, 8):
+    d.site_xpos[site] = R @ np.array([x, 0.0, 0.058]) + d.xpos[m.body("phantom").id]
+    d.site_xmat[site] = (R @ np.diag([1.0, -1.0, -1.0])).ravel()
+    h.update(probe.render(d).image.tobytes())
 print(hashlib.sha256(np.ascontiguousarray(c).tobytes()).hexdigest(), h.hexdigest())
 """
 

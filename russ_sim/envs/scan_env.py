@@ -34,8 +34,10 @@ from russ_sim.control import ControlLoop, Target
 from russ_sim.control.safety import FLOOR_MARGIN_M, ProtectiveStop, safe_target
 from russ_sim.control.wrench import probe_contact_wrench
 from russ_sim.jit import announce_first_compile
-from russ_sim.envs.moves import PlanarPose, PhantomMove, pose_at, sample_moves
+from russ_sim.envs.moves import PlanarPose, PhantomMove, bend_at, pose_at, sample_moves
+from russ_sim.phantom.articulation import Articulation
 from russ_sim.scene import build_model, park_robot, reset_to_home
+from russ_sim.scene.compose import SceneConfig
 from russ_sim.sensors import CameraConfig, RGBDCamera, UltrasoundProbe
 from russ_sim.sensors.errors import (RobotKinematics, camera_errors, joint_offsets, link_errors,
                                      probe_calibration_offset, resolved, torque_sensor_error)
@@ -66,7 +68,8 @@ class ScanEnv(gym.Env):
         announce_first_compile()
         if render_mode == "depth_array" and not c.observe_depth:
             raise ValueError("render_mode='depth_array' renders the camera's depth frame: it needs observe_depth=true")
-        self.model = build_model()
+        self.articulated = c.move_kind != "rigid"
+        self.model = build_model(SceneConfig(articulated=self.articulated))
         self.data = mujoco.MjData(self.model)
         self.loop = ControlLoop(self.model, self.data, control_hz=c.control_hz)
         self.loop.protective_stop = ProtectiveStop(self.model, self.loop.index, c.safety_force_n)
@@ -75,6 +78,12 @@ class ScanEnv(gym.Env):
         self._phantom_body = self.model.body("phantom").id
         self._aruco = self.model.body("aruco").id
         self._mocap = int(self.model.body("phantom").mocapid[0])
+        self._forearm = None  # (body id, mocap id, the elbow, the heightfields' cutter) of an articulated arm
+        if self.articulated:
+            from russ_sim.scene.articulated import FOREARM_BODY, ArmJoint, CutHeightfields
+
+            fa = self.model.body(FOREARM_BODY)
+            self._forearm = (fa.id, int(fa.mocapid[0]), ArmJoint(), CutHeightfields(self.model))
         self._joint_qpos = np.array([self.model.joint(f"joint{i}").qposadr[0] for i in range(1, 8)])
         self._joint_dof = np.array([self.model.joint(f"joint{i}").dofadr[0] for i in range(1, 8)])
         self.camera = None
@@ -238,7 +247,7 @@ class ScanEnv(gym.Env):
         self.floor_z = self._z_phantom + FLOOR_MARGIN_M  # the board's top (phantom origin) + margin
         self._initial = PlanarPose(float(pos0[0] + jitter[0]), float(pos0[1] + jitter[1]), float(yaw0 + dyaw))
         self._moves = sample_moves(rng, c, self._initial)
-        self._set_phantom(self._initial)
+        self._set_phantom(self._initial, Articulation())
         mujoco.mj_forward(m, d)
         self.loop.reset()
         self.loop.before_physics_step = self._physics_hook if self._moves else None
@@ -291,13 +300,38 @@ class ScanEnv(gym.Env):
 
     # --- internals ------------------------------------------------------------------
 
-    def _set_phantom(self, pose: PlanarPose) -> None:
-        self.data.mocap_pos[self._mocap] = (pose.x, pose.y, self._z_phantom)
-        self.data.mocap_quat[self._mocap] = yaw_quat(pose.yaw)
+    def _set_phantom(self, pose: PlanarPose, bend: Articulation) -> None:
+        self._place(self.data.mocap_pos, self.data.mocap_quat, pose, bend)
+        if self._forearm is not None:
+            self._forearm[3].update(self.data)  # the parts' heightfields onto the bent skin
+
+    def _place(self, mocap_pos: np.ndarray, mocap_quat: np.ndarray, pose: PlanarPose, bend: Articulation) -> None:
+        """Write the phantom's (and the forearm's) mocap poses for a board pose and a bend."""
+        mocap_pos[self._mocap] = (pose.x, pose.y, self._z_phantom)
+        mocap_quat[self._mocap] = yaw_quat(pose.yaw)
+        if self._forearm is not None:
+            from russ_sim.scene.articulated import forearm_mocap_pose
+
+            _, mid, joint, _ = self._forearm
+            mocap_pos[mid], mocap_quat[mid] = forearm_mocap_pose(
+                mocap_pos[self._mocap], mocap_quat[self._mocap], joint.elbow.forearm_transform(bend))
 
     def _physics_hook(self, d: mujoco.MjData) -> None:
-        pose, _ = pose_at(self._moves, self._initial, d.time + self.model.opt.timestep)
-        self._set_phantom(pose)
+        t = d.time + self.model.opt.timestep
+        pose, _ = pose_at(self._moves, self._initial, t)
+        self._set_phantom(pose, bend_at(self._moves, t))
+
+    def bend(self) -> Articulation:
+        """Ground truth: the arm's articulation now (rest for the rigid arm)."""
+        return bend_at(self._moves, float(self.data.time))
+
+    def forearm_pose(self) -> np.ndarray:
+        """Ground truth (7,) pose of the forearm in {b}: of its body in the articulated
+        scene, of the phantom in the rigid one (the forearm moves with it)."""
+        if self._forearm is None:
+            return self.phantom_pose()
+        bid = self._forearm[0]
+        return np.concatenate([self.data.xpos[bid], self.data.xquat[bid]])
 
     def phantom_moving(self) -> bool:
         return pose_at(self._moves, self._initial, self.data.time)[1]
@@ -411,11 +445,11 @@ class ScanEnv(gym.Env):
         if T <= 0 or not self._moves:
             return None
         p0, _ = pose_at(self._moves, self._initial, t - T)
-        if p0 == pose_at(self._moves, self._initial, t)[0]:
+        b0 = bend_at(self._moves, t - T)
+        if p0 == pose_at(self._moves, self._initial, t)[0] and b0 == bend_at(self._moves, t):
             return None
         pos, quat = self.data.mocap_pos.copy(), self.data.mocap_quat.copy()
-        pos[self._mocap] = (p0.x, p0.y, self._z_phantom)
-        quat[self._mocap] = yaw_quat(p0.yaw)
+        self._place(pos, quat, p0, b0)
         return pos, quat
 
     def _state(self) -> tuple:
@@ -464,9 +498,16 @@ class ScanEnv(gym.Env):
         return obs
 
     def _phantom_x(self) -> float:
-        """Ground truth: the probe's coordinate along the arm axis (phantom x), m."""
+        """Ground truth: the probe's coordinate along the arm axis (phantom x of the rest
+        arm), m."""
         R = self.data.xmat[self._phantom_body].reshape(3, 3)
-        return float(R[:, 0] @ (self.data.site_xpos[self._probe_site] - self.data.xpos[self._phantom_body]))
+        p = R.T @ (self.data.site_xpos[self._probe_site] - self.data.xpos[self._phantom_body])
+        if self._forearm is not None:
+            from russ_sim.phantom._articulation_kernel import rest_point
+
+            joint = self._forearm[2]
+            return float(rest_point(p[0], p[1], p[2], joint.packed_from(self.model, self.data))[0])
+        return float(p[0])
 
     def _reward_terms(self, contact: float, control) -> dict:
         c = self.config
@@ -488,6 +529,8 @@ class ScanEnv(gym.Env):
         started = sum(1 for mv in self._moves if self.data.time >= mv.start_s)
         out = {
             "phantom_pose": self.phantom_pose(),
+            "forearm_pose": self.forearm_pose(),
+            "articulation": np.array([self.bend().flexion_deg, self.bend().rotation_deg]),  # deg: flexion, rotation
             "phantom_moving": self.phantom_moving(),
             "moves_applied": started,
             "contact_force": contact,
@@ -519,6 +562,16 @@ class ScanEnv(gym.Env):
             self._view_cam = mujoco.MjvCamera()
             self._view_cam.lookat[:] = (0.45, 0.0, 0.15)
             self._view_cam.distance, self._view_cam.azimuth, self._view_cam.elevation = 1.5, 200.0, -25.0
+            if self.articulated:
+                from russ_sim.scene.articulated import bent_meshes
+
+                self._view_bent, self._view_uploaded = bent_meshes(self.model), -1
+        if self.articulated:
+            self._view_bent.update(self.data)
+            if self._view_uploaded != self._view_bent.version:
+                self._viewer._gl_context.make_current()
+                self._view_bent.upload(self._viewer._mjr_context)
+                self._view_uploaded = self._view_bent.version
         self._viewer.update_scene(self.data, self._view_cam)
         img = self._viewer.render().copy()
         if self._bframe is not None:  # B-mode inset, top-right, 1/3 of the view's height

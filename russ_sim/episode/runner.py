@@ -17,7 +17,7 @@ from russ_sim.episode.metrics import episode_summary
 from russ_sim.episode.outputs import write_outputs
 
 # info keys that carry ground truth: hidden from the policy (tests check it never needs them)
-GROUND_TRUTH_INFO = ("phantom_pose", "phantom_moving", "moves_applied", "contact_force", "vessel_in_view",
+GROUND_TRUTH_INFO = ("phantom_pose", "forearm_pose", "articulation", "phantom_moving", "moves_applied", "contact_force", "vessel_in_view",
                      "vessel_mask", "coupled", "reward_terms", "marker_position", "arm_mask", "robot_mask")
 
 

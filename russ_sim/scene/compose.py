@@ -26,16 +26,21 @@ class SceneConfig:
     with_probe: mount the probe holder on the flange (False gives the bare robot, as for
         the DH test). with_phantom: put the arm phantom on the table.
     tissue_stiffness: N/m of the compliant skin surface (None keeps the phantom file's).
+    articulated: the forearm as a body of its own, turning about the elbow
+        (russ_sim.scene.articulated); False keeps the phantom one rigid body.
     """
 
     with_probe: bool = True
     with_phantom: bool = True
+    articulated: bool = False
     tissue_stiffness: float | None = None
     timestep: float = 0.001
 
     def __post_init__(self) -> None:
         if self.tissue_stiffness is not None and not (self.tissue_stiffness > 0 and np.isfinite(self.tissue_stiffness)):
             raise ValueError(f"tissue_stiffness must be a positive finite N/m value or None, got {self.tissue_stiffness!r}")
+        if self.articulated and not self.with_phantom:
+            raise ValueError("articulated=True needs the phantom (with_phantom=True)")
         if not (0 < self.timestep <= 0.005):
             raise ValueError(f"timestep must be in (0, 0.005] s, got {self.timestep!r}")
 
@@ -69,7 +74,8 @@ def _attach(site: mujoco.MjsSite, child: mujoco.MjSpec, body: str) -> None:
 
 
 def build_spec(config: SceneConfig = SceneConfig()) -> mujoco.MjSpec:
-    """The composed (uncompiled) scene spec."""
+    """The composed (uncompiled) scene spec (an articulated one is finished after
+    compiling: build_model)."""
     scene = mujoco.MjSpec.from_file(str(paths.require(paths.ENVS_DIR / "scene.xml")))
     scene.option.timestep = config.timestep
     robot = mujoco.MjSpec.from_file(str(paths.require(paths.IIWA14_DIR / "iiwa14.xml")))
@@ -82,6 +88,10 @@ def build_spec(config: SceneConfig = SceneConfig()) -> mujoco.MjSpec:
         _attach(scene.site("phantom_mount"), phantom, "phantom")
         if config.tissue_stiffness is not None:
             scene.joint("tissue_indentation").stiffness[0] = config.tissue_stiffness
+        if config.articulated:
+            from russ_sim.scene.articulated import add_forearm
+
+            add_forearm(scene)
     return scene
 
 
@@ -89,7 +99,13 @@ def build_model(config: SceneConfig = SceneConfig()) -> mujoco.MjModel:
     """Compile the scene. The `home` keyframe holds the robot's home posture."""
     spec = build_spec(config)
     with _quiet_empty_prefix():
-        return spec.compile()
+        model = spec.compile()
+    if config.articulated:
+        from russ_sim.phantom import ArmPhantom
+        from russ_sim.scene.articulated import split_compiled
+
+        split_compiled(model, ArmPhantom().params.elbow_x)
+    return model
 
 
 def reset_to_home(model: mujoco.MjModel, data: mujoco.MjData) -> None:

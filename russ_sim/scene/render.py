@@ -7,6 +7,8 @@ import os
 import mujoco
 import numpy as np
 
+from russ_sim.scene.articulated import bent_meshes, is_articulated
+
 
 def _check_size(model: mujoco.MjModel, height: int, width: int) -> None:
     if height > model.vis.global_.offheight or width > model.vis.global_.offwidth:
@@ -135,6 +137,21 @@ class RGBDRenderer:
         self._static_cache: dict[int, tuple[np.ndarray, np.ndarray, np.ndarray]] = {}  # camera id: (key, rgb, depth)
         self._static_seen: dict[int, np.ndarray] = {}  # camera id: the key of the last call that missed the cache
         self.layering_blocker = layering_blocker(model)
+        # A bent arm's skin and artery meshes (russ_sim.scene.articulated): bent to each
+        # state before it is drawn, and uploaded to this context when they changed.
+        self._bent = None
+        if is_articulated(model):
+            self._bent = bent_meshes(model)
+            self._uploaded = self._bent.version
+
+    def _sync_meshes(self, data: mujoco.MjData) -> None:
+        if self._bent is None:
+            return
+        self._bent.update(data)
+        if self._uploaded != self._bent.version:
+            self._gl.make_current()
+            self._bent.upload(self._con)
+            self._uploaded = self._bent.version
 
     def render(
         self, data: mujoco.MjData, camera: str, option: mujoco.MjvOption | None = None
@@ -154,6 +171,7 @@ class RGBDRenderer:
         """The GL read-back itself: rgb uint8 and the reversed-Z depth buffer, rows bottom-up
         (metric depth = depth_d / (buffer + depth_c)). The renderer's own arrays, overwritten
         by the next render: for callers that convert them in one pass (the camera model)."""
+        self._sync_meshes(data)
         self._cam.fixedcamid = self.model.camera(camera).id
         self._gl.make_current()
         mujoco.mjv_updateScene(self.model, data, option or self._opt, None, self._cam,
@@ -168,6 +186,7 @@ class RGBDRenderer:
         if self.layering_blocker is not None:
             return self.render_gl(data, camera)
         cid = self.model.camera(camera).id
+        self._sync_meshes(data)
         key = self._static_key(data, cid)
         cached = self._static_cache.get(cid)
         if cached is None or not np.array_equal(cached[0], key):
@@ -210,15 +229,16 @@ class RGBDRenderer:
 
     def _static_key(self, data: mujoco.MjData, cid: int) -> np.ndarray:
         """Everything the static layer's pixels depend on that can change between frames:
-        the poses of its geoms, the lights and the camera, and the model's visual fields a
-        caller may edit (colours, materials, sizes, lights, field of view)."""
+        the poses of its geoms, the lights and the camera, the model's visual fields a
+        caller may edit (colours, materials, sizes, lights, field of view) and the bent
+        meshes' version."""
         m, g = self.model, self._static_geoms
         mat = m.geom_matid[g]
         parts = [data.geom_xpos[g], data.geom_xmat[g], m.geom_rgba[g], mat, m.geom_size[g], m.geom_type[g],
                  m.geom_dataid[g], m.mat_rgba, m.mat_emission, m.mat_specular, m.mat_shininess, m.light_active,
                  m.light_diffuse, m.light_ambient, m.light_specular, data.light_xpos, data.light_xdir,
                  data.cam_xpos[cid], data.cam_xmat[cid], m.cam_fovy[cid:cid + 1], m.vis.headlight.ambient,
-                 m.vis.headlight.diffuse, m.vis.headlight.specular]
+                 m.vis.headlight.diffuse, m.vis.headlight.specular, [0 if self._bent is None else self._bent.version]]
         return np.concatenate([np.asarray(a, dtype=np.float64).ravel() for a in parts])
 
     def _moving_box(self, data: mujoco.MjData, cid: int) -> tuple[int, int, int, int] | None:
@@ -258,6 +278,7 @@ class RGBDRenderer:
         self, data: mujoco.MjData, camera: str, option: mujoco.MjvOption | None = None
     ) -> np.ndarray:
         """Geom id seen by every pixel (H×W int32), −1 where no geom (MuJoCo's ID-colour pass)."""
+        self._sync_meshes(data)
         self._cam.fixedcamid = self.model.camera(camera).id
         self._gl.make_current()
         mujoco.mjv_updateScene(self.model, data, option or self._opt, None, self._cam,

@@ -12,6 +12,8 @@ from __future__ import annotations
 import numpy as np
 from numba import njit, prange
 
+from russ_sim.phantom._articulation_kernel import rest_point
+
 _AIR, _SKIN, _MUSCLE, _WALL, _BLOOD = 0, 1, 3, 5, 6
 
 
@@ -48,14 +50,17 @@ def scanline_sources(
     art_x0, art_dx, art_y, art_z, art_r, art_wall, art_box,
     tissue_z, tissue_step_gain, tissue_echo, seed, echo_scale, spec_scale, reverb,
     gauss_table, cell_inv,
-    src_re, src_im, halo, mask, tissue,
+    src_re, src_im, halo, mask, tissue, bend,
 ):
     """Complex echo sources along every scanline, src[u, halo + v] (scanline-major, the
     layout of psf_image; only rows [halo, halo + H) are written, the caller keeps the rest
     zero), the lumen mask and the tissue label of every pixel (H, W) (0: air, or nothing
     imaged). cell_inv: 1 / the scatterer cell's size (m).
     art_box (n − 1, 4): per centreline segment the y and z bounds of its wall (artery_box):
-    points outside skip the interpolation, which is most of the image."""
+    points outside skip the interpolation, which is most of the image.
+    bend: None for the arm at rest; for a bent arm its packed articulation
+    (russ_sim.phantom._articulation_kernel): every lookup point goes back to the rest arm
+    first, the anatomy's (and the scatterers') own frame. None compiles without the branch."""
     H = depths.shape[0]
     W = face.shape[0]
     nx, ny, nz = ct.shape
@@ -79,6 +84,8 @@ def scanline_sources(
             px = face[u, 0] + ls * beam[0]
             py = face[u, 1] + ls * beam[1]
             pz = face[u, 2] + ls * beam[2]
+            if bend is not None:
+                px, py, pz = rest_point(px, py, pz, bend)
             i = int(np.floor((px - ct_origin[0]) * inv_spacing + 0.5))
             j = int(np.floor((py - ct_origin[1]) * inv_spacing + 0.5))
             k = int(np.floor((pz - ct_origin[2]) * inv_spacing + 0.5))

@@ -42,7 +42,9 @@ import numpy as np
 from scipy.interpolate import RegularGridInterpolator
 
 from russ_sim.phantom import ArmPhantom
+from russ_sim.phantom._articulation_kernel import articulated_points, rest_points
 from russ_sim.phantom.files import LabelVolume, load_ct
+from russ_sim.scene.articulated import FOREARM_INDENTATION, ArmJoint, is_articulated
 from russ_sim.sensors._bmode_kernel import (
     aperture_power,
     artery_box,
@@ -171,6 +173,12 @@ class UltrasoundProbe:
         self._site = model.site("probe").id
         self._phantom = model.body("phantom").id
         self._indent = model.jnt_qposadr[model.joint("tissue_indentation").id]
+        # A bent arm (russ_sim.scene.articulated): pixels go back to the rest arm to be looked up.
+        self._joint = None
+        if is_articulated(model):
+            self._joint = ArmJoint()
+            self._forearm_indent = model.jnt_qposadr[model.joint(FOREARM_INDENTATION).id]
+            self._bent_centreline: tuple[bytes, np.ndarray] | None = None
         stations = self.phantom.artery_stations(881)
         centre = self.phantom.artery_centerline(stations)
         self._art_x, self._art_y, self._art_z = stations, centre[:, 1], centre[:, 2]
@@ -264,12 +272,33 @@ class UltrasoundProbe:
         face = p_ph[None, :] + self.y_p[:, None] * R[:, 1][None, :]
         return face, R[:, 2], R[:, 1]
 
+    def _bend(self, data: mujoco.MjData) -> np.ndarray | None:
+        """The packed articulation of a bent arm; None for a rigid or unbent one."""
+        if self._joint is None:
+            return None
+        art = self._joint.packed_from(self.model, data)
+        return art if np.any(art[5:]) else None
+
+    def _rest_scanlines(self, data: mujoco.MjData, face: np.ndarray, beam: np.ndarray, bend: np.ndarray):
+        """The face points and beam in the rest arm's frame, and the indentation of the part
+        under the face's centre (a bent arm)."""
+        face_rest = np.empty_like(face)
+        rest_points(np.ascontiguousarray(face), bend, face_rest)
+        centre = face[len(face) // 2]
+        ends = np.empty((2, 3))
+        rest_points(np.stack([centre, centre + 1e-3 * beam]), bend, ends)
+        beam_rest = (ends[1] - ends[0]) / np.linalg.norm(ends[1] - ends[0])
+        adr = self._indent if ends[0, 0] < self._joint.elbow.station else self._forearm_indent
+        return face_rest, beam_rest, -float(data.qpos[adr])
+
     def _coupling(self, data: mujoco.MjData, face: np.ndarray, beam: np.ndarray,
-                  skin: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
-        """(gap, coupled) of the given scanlines' face points: height above the undeformed
-        skin (< 0: pressed in) and whether the scanline images tissue."""
+                  skin: np.ndarray | None = None, indent: float | None = None) -> tuple[np.ndarray, np.ndarray]:
+        """(gap, coupled) of the given scanlines' face points (in the rest arm's frame):
+        height above the undeformed skin (< 0: pressed in) and whether the scanline images
+        tissue. indent: the tissue's indentation under the face (None: the upper arm's)."""
         c = self.config
-        indent = -float(data.qpos[self._indent])  # ≥ 0 when pressed (tissue surface down)
+        if indent is None:
+            indent = -float(data.qpos[self._indent])  # ≥ 0 when pressed (tissue surface down)
         skin = self._skin(face[:, :2]) if skin is None else skin
         gap = face[:, 2] - skin
         # Soft tissue bulges around a pressed face and fills gaps up to `conformity`× the
@@ -285,7 +314,9 @@ class UltrasoundProbe:
         c = self.config
         p0, R = self._probe_in_phantom(data)  # p0: the face's centre (y_p = 0)
         normal, lat, beam = R[:, 0], R[:, 1], R[:, 2]
-        rel = self._art_xyz - p0
+        bend = self._bend(data)
+        art_xyz = self._art_xyz if bend is None else self._bent_artery(bend)
+        rel = art_xyz - p0
         f = rel @ normal
         cross = np.flatnonzero(np.signbit(f[:-1]) != np.signbit(f[1:]))
         if cross.size == 0:
@@ -294,7 +325,7 @@ class UltrasoundProbe:
         w = f[i] / (f[i] - f[i + 1])
         centre = rel[i] + w * (rel[i + 1] - rel[i])
         r = self._art_r[i] + w * (self._art_r[i + 1] - self._art_r[i])
-        tangent = self._art_xyz[i + 1] - self._art_xyz[i]
+        tangent = art_xyz[i + 1] - art_xyz[i]
         tangent /= np.linalg.norm(tangent)
         # the oblique cut of a tube of radius r is an ellipse: its half-extent along an
         # in-plane direction e is r / sqrt(1 − (e·t)²)
@@ -309,7 +340,11 @@ class UltrasoundProbe:
         # uncoupled scanline is not wholly in view)
         cols = np.arange(int(np.ceil(u_lo)) - 1, int(np.floor(u_hi)) + 2)
         face = p0[None, :] + self.y_p[cols, None] * lat[None, :]
-        gap, coupled = self._coupling(data, face, beam, _bilinear(self._skin, face[:, :2]))
+        if bend is None:
+            gap, coupled = self._coupling(data, face, beam, _bilinear(self._skin, face[:, :2]))
+        else:
+            face, beam_rest, indent = self._rest_scanlines(data, face, beam, bend)
+            gap, coupled = self._coupling(data, face, beam_rest, _bilinear(self._skin, face[:, :2]), indent)
         if not coupled.all():
             return False
         # the image shows depth d at the s with s + gap·exp(−s/λ) = d (render's lookup depth)
@@ -321,11 +356,25 @@ class UltrasoundProbe:
         v_bot = (s_bot - c.eps0) / self.dz
         return bool(0 < v_bot < c.height - 3)
 
+    def _bent_artery(self, bend: np.ndarray) -> np.ndarray:
+        """The artery's centreline stations, bent (kept for the last articulation)."""
+        key = bend.tobytes()
+        if self._bent_centreline is None or self._bent_centreline[0] != key:
+            out = np.empty_like(self._art_xyz)
+            articulated_points(self._art_xyz, bend, out)
+            self._bent_centreline = (key, out)
+        return self._bent_centreline[1]
+
     def render(self, data: mujoco.MjData) -> BModeFrame:
         """One B-mode frame of the current state."""
         c = self.config
         face, beam, _ = self.plane_points(data)
-        gap, coupled = self._coupling(data, face, beam)
+        bend = self._bend(data)
+        if bend is None:
+            gap, coupled = self._coupling(data, face, beam)
+        else:
+            face_rest, beam_rest, indent = self._rest_scanlines(data, face, beam, bend)
+            gap, coupled = self._coupling(data, face_rest, beam_rest, indent=indent)
 
         # Lookup points: s below the face along the beam; near the face the tissue is
         # squeezed (pressed in) or pulled up (bulge): the skin stays at the face, deep
@@ -340,7 +389,7 @@ class UltrasoundProbe:
             float(self._art_x[0]), float(self._art_x[1] - self._art_x[0]), self._art_y, self._art_z, self._art_r,
             self.phantom.params.artery_wall, self._art_box, TISSUE_Z, self._step_gain, self._echo,
             c.seed, 0.2, 3.0, self._reverb, self._gauss, 1.0 / SCATTER_CELL_M, src_re, src_im, self._halo,
-            mask, tissue,
+            mask, tissue, bend,
         )
         k = self._psf_rows
         if self._aperture_coupling is None or not np.array_equal(coupled, self._aperture_coupling):
