@@ -33,6 +33,9 @@ MOVE_CASES = (1, 2)  # paper Sec. IV: 1 = robot leaves the camera view, 2 = robo
 # What a move does: the paper's rigid move of the phantom with its board; elbow flexion or
 # forearm rotation, the board still; or all three (russ_sim/envs/moves.py)
 MOVE_KINDS = ("rigid", "flexion", "rotation", "combined")
+# How the pipeline models the arm after a move: one rigid body (the paper's), or the upper
+# arm and the forearm each rigid, joined at the elbow (russ_sim/registration/parts.py)
+MOTION_MODELS = ("rigid", "parts")
 REWARD_TERMS = ("visibility", "progress", "force", "safety")
 # The highest force applied in robotic ultrasound exams found by the systematic review
 # Sensors 25(11):3415, 2025 (26 studies, abdominal exams): no task may allow more contact force.
@@ -133,6 +136,7 @@ class TaskConfig:
     trigger_mode: str = "segments"  # Eq. 6 per slice of the arm ("segments") or on the whole mask ("global", the paper)
     registration_frames: int = 5  # depth frames of the still scene averaged into P_c (registration.average_depth)
     resume_threshold_m: float = 0.01  # e_mc < 1 cm → resume (Eq. 7)
+    motion_model: str = "rigid"
     resume_without_marker: bool = True  # marker hidden: resume if the registration is good (ours)
     mask_backend: str = "learned"  # arm mask: "learned" (UNet-VGG16), "threshold" (colour/depth baseline), "oracle" (GT)
     oracle_transform: bool = False  # ablation: true T_mc instead of registration
@@ -376,6 +380,8 @@ RULES: dict[str, Rule] = {
     "trigger_mode": one_of(TRIGGER_MODES, "segments: Eq. 6 per slice, masks averaged; global: the paper's whole-mask Eq. 6"),
     "registration_frames": number(1, unit="depth frames"),
     "resume_threshold_m": number(0, lo_open=True, unit="m"),
+    "motion_model": one_of(MOTION_MODELS, "rigid: the whole arm registered as one body (the paper's); parts: the "
+                           "upper arm and the forearm each registered, the path bent over the elbow"),
     "resume_without_marker": flag(),
     "mask_backend": one_of(MASK_BACKENDS),
     "oracle_transform": flag(),

@@ -201,7 +201,10 @@ def test_doubtful_reregistration_is_recaptured_then_the_sweep_ends_named(fails, 
     cfg = load_task("fast_scan", move_case=1, confidence_correction=False)
     policy = MotionAwarePolicy(cfg, np.eye(3), np.eye(4), _BandSegmenter(False))
     policy.T_base_ct = np.eye(4)
-    monkeypatch.setattr(policy, "_cloud", lambda obs, info: np.zeros((10, 3)))
+    from russ_sim.registration.clouds import CameraCloud
+
+    cloud = CameraCloud(np.zeros((10, 3)), np.array([0.0, 0.0, 1.0, 0.0]), 10, np.zeros(3))
+    monkeypatch.setattr(policy, "_cloud", lambda obs, info: cloud)
     policy._break_pose = np.eye(4)
     t, dt = 30.0, 0.01
     policy._enter(Phase.REREGISTER, t)
@@ -221,3 +224,26 @@ def test_doubtful_reregistration_is_recaptured_then_the_sweep_ends_named(fails, 
     # every attempt averaged fresh frames: registration_frames camera frames apart
     gaps = np.diff([e.time for e in policy.events if e.kind in ("reregister_retry", "reregistered", "reregister_failed")])
     assert np.all(gaps >= (cfg.registration_frames - 1) * cfg.camera_every * dt - 1e-9)
+
+
+@pytest.mark.slow
+def test_a_flexion_move_is_detected_and_compensated_part_wise(monkeypatch):
+    """The elbow flexes (10–30°) while the probe scans towards it; the part-wise pipeline
+    stops, registers the upper arm and the forearm each, bends the rest of the path over
+    the elbow and completes the sweep; the artery's TRE along that path is under 2 mm on
+    both parts, where no rigid transform gets the forearm under 2 mm."""
+    import russ_sim.episode.runner as ep
+
+    monkeypatch.setattr(ep, "policy_info", lambda info, config: GroundTruthGuard(policy_info(info, config)))
+    res = run_episode(seed=0, config=_config(1, move_kind="flexion", motion_model="parts", sweep_start_m=0.18),
+                      progress=False, record=False)
+    s = res.summary
+    assert s["moves_applied"] == 1 and s["moves_detected"] == 1, s["events"]
+    reg = next(e for e in s["events"] if e["kind"] == "reregistered")
+    true_flexion = float(res.log["articulation"][-1][0])
+    assert all(s["resumed"]) and s["sweep_complete"] and not s["safety_stop"], s["events"]
+    tre = s["path_tre_mm"][0]
+    assert tre["accepted"] and tre["mean"] < 2.0 and tre["forearm"] < 2.0, tre
+    assert tre["rigid_floor_max"] > 2.0, tre  # the bend is one no rigid registration could follow
+    assert s["coverage"] > 0.9
+    assert 10.0 <= true_flexion <= 30.0 and abs(reg["flexion_deg"] - true_flexion) < 2.0, (reg, true_flexion)

@@ -11,20 +11,102 @@ from russ_sim.atomic import plain
 JUNCTION_FRAMES = 10  # frames each side of a junction for the stitch gap
 
 
-def _true_centerline(pose7: np.ndarray, n: int = 4000) -> np.ndarray:
+def _true_map(pose7: np.ndarray, bend_deg=None):
+    """Rest phantom points (N, 3) → their true positions in {b}: bent by the articulation
+    (flexion, rotation in degrees; None or zeros: rest), then placed by the phantom's pose."""
     from russ_sim.phantom import ArmPhantom
+    from russ_sim.phantom.articulation import Articulation, Elbow
     from russ_sim.transforms import quat_to_mat
+
+    R, t = quat_to_mat(pose7[3:]), pose7[:3]
+    if bend_deg is None or not np.any(bend_deg):
+        return lambda p: np.asarray(p) @ R.T + t
+    elbow, art = Elbow(ArmPhantom()), Articulation(*map(float, bend_deg))
+    return lambda p: elbow.articulate(np.asarray(p), art) @ R.T + t
+
+
+def _true_centerline(pose7: np.ndarray, bend_deg=None, n: int = 4000) -> np.ndarray:
+    from russ_sim.phantom import ArmPhantom
 
     ph = ArmPhantom()
     half = ph.params.artery_length / 2
-    pts = ph.artery_centerline(np.linspace(-half, half, n))
-    return pts @ quat_to_mat(pose7[3:]).T + pose7[:3]
+    return _true_map(pose7, bend_deg)(ph.artery_centerline(np.linspace(-half, half, n)))
 
 
-def _phantom_x(point: np.ndarray, pose7: np.ndarray) -> float:
+def _phantom_x(point: np.ndarray, pose7: np.ndarray, bend_deg=None) -> float:
+    """The rest arm's station (phantom x) of a point in {b}, for the phantom's true pose
+    and articulation."""
     from russ_sim.transforms import quat_to_mat
 
-    return float(quat_to_mat(pose7[3:])[:, 0] @ (point - pose7[:3]))
+    p = quat_to_mat(pose7[3:]).T @ (point - pose7[:3])
+    if bend_deg is not None and np.any(bend_deg):
+        from russ_sim.phantom import ArmPhantom
+        from russ_sim.phantom.articulation import Articulation, Elbow
+
+        p = Elbow(ArmPhantom()).rest(p[None, :], Articulation(*map(float, bend_deg)))[0]
+    return float(p[0])
+
+
+TRE_STEP_M = 0.001  # artery stations 1 mm apart along the remaining path
+
+
+def _kabsch(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """The rigid 4×4 minimising Σ|T·a − b|² (Kabsch: SVD of the cross-covariance)."""
+    ca, cb = a.mean(axis=0), b.mean(axis=0)
+    U, _, Vt = np.linalg.svd((a - ca).T @ (b - cb))
+    D = np.diag([1.0, 1.0, np.sign(np.linalg.det(Vt.T @ U.T))])
+    T = np.eye(4)
+    T[:3, :3] = Vt.T @ D @ U.T
+    T[:3, 3] = cb - T[:3, :3] @ ca
+    return T
+
+
+def path_tre(policy, log, config, applied) -> list[dict | None]:
+    """Per applied move: the target registration error (mm) of the artery along the path
+    left after the break — the last re-registration estimate after the move (taken or
+    not: `accepted` says which) against the truth at that time — mean and max over its
+    stations, and the mean on each part (the rest arm's station against the elbow; None
+    where the remaining path has no station). None where no estimate was made."""
+    from russ_sim.phantom import ArmPhantom
+    from russ_sim.registration import skin_template
+
+    ph = ArmPhantom()
+    t = log["time"]
+    out = []
+    detections = [e for e in policy.events if e.kind == "motion_detected"]
+    for k, mv in enumerate(applied):
+        until = applied[k + 1].start_s if k + 1 < len(applied) else np.inf
+        regs = [r for r in policy.reregistrations if mv.start_s < r[0] < until]
+        det = next((e for e in detections if e.time >= mv.start_s), None)
+        if not regs or det is None or policy._plan_ct is None:
+            out.append(None)
+            continue
+        tr, belief, accepted = regs[-1]
+        i = min(int(np.searchsorted(t, tr)), len(t) - 1)
+        plan = policy._plan_ct
+        s0 = float(det.detail.get("break_s", 0.0))
+        keep = plan.arc_length >= s0 - 1e-9
+        xs = plan.positions[keep, 0]
+        lo, hi = float(xs.min()), float(xs.max())
+        stations = np.arange(lo, hi + 1e-9, TRE_STEP_M)
+        if len(stations) == 0:
+            out.append(None)
+            continue
+        rest = ph.artery_centerline(stations)
+        true = _true_map(log["phantom"][i], log["articulation"][i])
+        err = 1e3 * np.linalg.norm(belief.points(rest) - true(rest), axis=1)
+        # the floor of any one rigid transform: the least-squares fit of the seen skin's true
+        # motion (its top, rest → now), applied to the remaining artery
+        skin = skin_template().points
+        skin = skin[skin[:, 2] > 0.02]
+        T_fit = _kabsch(skin, true(skin))
+        floor = 1e3 * np.linalg.norm(rest @ T_fit[:3, :3].T + T_fit[:3, 3] - true(rest), axis=1)
+        parts = {}
+        for name, sel in (("upper_arm", stations < ph.params.elbow_x), ("forearm", stations >= ph.params.elbow_x)):
+            parts[name] = float(err[sel].mean()) if sel.any() else None
+        out.append({"mean": float(err.mean()), "max": float(err.max()), **parts, "accepted": bool(accepted),
+                    "rigid_floor_mean": float(floor.mean()), "rigid_floor_max": float(floor.max())})
+    return out
 
 
 def episode_summary(seed, config, env, policy, log, us_gt, sim_time, wall_loop, wall_total, terminated) -> dict:
@@ -70,19 +152,21 @@ def episode_summary(seed, config, env, policy, log, us_gt, sim_time, wall_loop, 
             T_back = invert(T_total)
             traj0 = traj0 @ T_back[:3, :3].T + T_back[:3, 3]
         xs = np.array([_phantom_x(p, plan_pose) for p in (traj0[0], traj0[-1])])
+        if config.motion_model == "parts":  # the stored trajectory is bent: the plan's own rest stations
+            xs = policy._plan_ct.positions[[0, -1], 0]
         lo, hi = xs.min(), xs.max()
         bins = np.zeros(max(int(np.ceil((hi - lo) / 0.001)), 1), bool)
         for f in policy.frames:
             gt = us_gt.get(f.time)
             if gt is None or not gt[0]:
                 continue
-            x = _phantom_x(f.T_base_probe[:3, 3], gt[1])
+            x = _phantom_x(f.T_base_probe[:3, 3], gt[1], gt[2])
             k = int((x - lo) / 0.001)
             if 0 <= k < len(bins):
                 bins[k] = True
         coverage = float(bins.mean())
     # stitched geometry against the true artery (after the last move)
-    final_line = _true_centerline(log["phantom"][-1]) if len(t) else None
+    final_line = _true_centerline(log["phantom"][-1], log["articulation"][-1]) if len(t) else None
     cents = [policy._centroid(f) for f in policy.frames]
     sweeps = np.array([f.sweep for f in policy.frames])
     gaps = {m: None for m in STITCH_METHODS}
@@ -119,6 +203,7 @@ def episode_summary(seed, config, env, policy, log, us_gt, sim_time, wall_loop, 
         "detection_delay_s": delays,
         "e_mc_mm": e_meas,
         "e_mc_true_mm": e_true,
+        "path_tre_mm": path_tre(policy, log, config, applied),
         "resumed": list(policy.resumed),
         "sweep_complete": bool(policy.sweep_complete),
         "failure": policy.failure,

@@ -100,7 +100,7 @@ def run_episode(seed: int = 0, config: TaskConfig | None = None, out_dir: Path |
     wall_start = time.perf_counter()
     limit = min(config.episode_s, max_sim_s or np.inf)
     trace = {k: [] for k in ("time", "contact_force", "probe", "phantom", "marker", "force_cmd", "phase",
-                              "vessel_in_view", "moving")}
+                              "vessel_in_view", "moving", "articulation")}
     us_gt = {}  # step time → (vessel fully in view, phantom pose) for the US frames the policy keeps
     bar = None
     if progress:
@@ -114,7 +114,8 @@ def run_episode(seed: int = 0, config: TaskConfig | None = None, out_dir: Path |
         n_frames = len(policy.frames)
         action = policy.act(obs, policy_info(info, config))
         if len(policy.frames) > n_frames:  # a frame kept from this observation: its ground truth
-            us_gt[policy.frames[-1].time] = (info["vessel_in_view"], info["phantom_pose"].copy())
+            us_gt[policy.frames[-1].time] = (info["vessel_in_view"], info["phantom_pose"].copy(),
+                                             info["articulation"].copy())
         obs, _, terminated, truncated, info = env.step(action)
         if observe is not None:
             observe(obs, info)
@@ -123,6 +124,7 @@ def run_episode(seed: int = 0, config: TaskConfig | None = None, out_dir: Path |
         trace["contact_force"].append(info["contact_force"])
         trace["probe"].append(obs["probe_pose"][:3].copy())
         trace["phantom"].append(info["phantom_pose"].copy())
+        trace["articulation"].append(info["articulation"].copy())
         trace["marker"].append(info["marker_position"].copy())
         trace["force_cmd"].append(action[6])
         trace["phase"].append(policy.phase.value)

@@ -5,6 +5,7 @@ from russ_sim.planning.trajectory import (
     K_ST,
     Trajectory,
     centerline,
+    bend_trajectory,
     map_trajectory,
     plan_trajectory,
     probe_rotations,
@@ -12,5 +13,5 @@ from russ_sim.planning.trajectory import (
     skin_normals,
 )
 
-__all__ = ["K_ST", "Trajectory", "centerline", "elbow_angle", "map_trajectory", "plan_trajectory", "probe_rotations",
+__all__ = ["K_ST", "Trajectory", "bend_trajectory", "centerline", "elbow_angle", "map_trajectory", "plan_trajectory", "probe_rotations",
            "project_to_skin", "reachable", "skin_normals"]

@@ -222,3 +222,12 @@ def map_trajectory(trajectory: Trajectory, T_mc: np.ndarray, start: int = 0) -> 
         trajectory.normals[sl] @ R.T,
         trajectory.arc_length[sl],
     )
+
+
+def bend_trajectory(rest: Trajectory, arm) -> Trajectory:
+    """The rest arm's path (CT frame) where a registration believes the arm is (`arm`: a
+    russ_sim.registration.parts.ArmPose): each pose with its part, bent between the parts
+    over the elbow; arc lengths stay (the path's own, on the rest arm)."""
+    rot = arm.rotations(rest.positions, rest.rotations)
+    turn = arm.rotations(rest.positions, np.tile(np.eye(3), (len(rest.positions), 1, 1)))
+    return Trajectory(arm.points(rest.positions), rot, np.einsum("nij,nj->ni", turn, rest.normals), rest.arc_length)

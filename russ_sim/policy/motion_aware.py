@@ -21,6 +21,7 @@ import numpy as np
 
 from russ_sim.compounding import TrackedFrame, fine_adjustment, registration_poses, vessel_centroid_px
 from russ_sim.config import TaskConfig
+from russ_sim.registration.parts import FOREARM, UPPER_ARM, ct_elbow
 from russ_sim.sensors.confidence import confidence_map, correction_angle
 from russ_sim.transforms import invert, make_transform, mat_to_rotvec, quat_to_mat, rot_x, rotvec_to_quat
 
@@ -52,6 +53,10 @@ FALSE_ALARM_M, FALSE_ALARM_DEG = 0.002, 1.0
 # then the sweep ends with the failure named (never a resume on a doubtful transform).
 MAX_RECAPTURES = 2
 RECAPTURE_FAILURES = ("residual", "overlap", "ambiguous-axis", "no-hypothesis")
+# The pipeline's bend zone over the elbow (motion_model='parts'): the registration leaves
+# it out of the part fits, the path blends between the parts over it (ours)
+PATH_BLEND_M = 0.025
+RETURN_CLEARANCE_M = 0.025  # the probe's face stays this far from the seen arm on its way back (under HOVER_M)
 RESUME_BLEND_M = 0.005  # after a move, the scan blends from the break pose into the plan over this path length
 
 
@@ -107,6 +112,43 @@ class Segment:
         return p, _slerp_R(self.R0, self.R1, u), u >= 1.0
 
 
+class SegmentChain:
+    """Segments one after the other (Segment's interface): a move around an obstacle."""
+
+    def __init__(self, segments: list[Segment]):
+        self.segments = segments
+        self.duration = sum(sg.duration for sg in segments)
+
+    def at(self, t):
+        for sg in self.segments[:-1]:
+            if t < sg.t0 + sg.duration:
+                p, R, _ = sg.at(t)
+                return p, R, False
+        return self.segments[-1].at(t)
+
+
+def clear_of(points: np.ndarray | None, p0, R0, p1, R1, t0, clearance: float):
+    """A move from (p0, R0) to (p1, R1) that keeps the probe's face `clearance` from the
+    arm as the camera saw it (points, {b}): the straight Segment where it does; else up
+    to `clearance` above the arm's highest point, across, and down (ours: the arm may
+    have been bent up into the way)."""
+    direct = Segment(p0, R0, p1, R1, t0)
+    if points is None or not len(points):
+        return direct
+    from scipy.spatial import cKDTree
+
+    tree = cKDTree(points)
+    samples = np.array([direct.at(t0 + u * direct.duration)[0] for u in np.linspace(0.0, 1.0, 60)])
+    if tree.query(samples)[0].min() >= clearance:
+        return direct
+    z = max(float(points[:, 2].max()) + clearance + HOVER_M, p0[2], p1[2])
+    up0, up1 = np.array([*p0[:2], z]), np.array([*p1[:2], z])
+    a = Segment(p0, R0, up0, R0, t0)
+    b = Segment(up0, R0, up1, R1, t0 + a.duration)
+    c = Segment(up1, R1, p1, R1, t0 + a.duration + b.duration)
+    return SegmentChain([a, b, c])
+
+
 def _cylindrical(p) -> np.ndarray:
     return np.array([np.hypot(p[0], p[1]), np.arctan2(p[1], p[0]), p[2]])
 
@@ -155,6 +197,9 @@ class MotionAwarePolicy:
         self.dt = control_dt
         self.skin_template = skin_template()
         self.artery_template = artery_template()
+        # The elbow, from the CT's bones (the template's anatomy): where the arm may bend
+        self.elbow_station, self.elbow_centre = ct_elbow()
+        self._template_parts = np.where(self.skin_template.points[:, 0] < self.elbow_station, UPPER_ARM, FOREARM)
         self._trigger_config = trigger_config(config, control_dt)
         self.trigger = MotionTrigger(segmenter, self._trigger_config)
         # Eq. 6 on the whole mask only: used once a stop turned out to be a false alarm
@@ -186,6 +231,11 @@ class MotionAwarePolicy:
         self.s = 0.0  # arc length along the trajectory (m)
         self.T_base_ct = None
         self.T_mc_list: list[np.ndarray] = []
+        # where the arm is believed to be after each registration (ArmPose: rigid, or bent at
+        # the elbow with motion_model='parts'); [0] the initial registration's
+        self.beliefs: list = []
+        self.reregistrations: list = []  # (time, ArmPose, accepted) of every re-registration's estimate
+        self._plan_ct = None  # the planned path on the rest arm, CT frame
         self.marker_before = None
         self.e_mc_list: list[float] = []
         self.resumed: list[bool] = []
@@ -206,6 +256,7 @@ class MotionAwarePolicy:
         self._whole_mask_only = False  # after a false alarm only Eq. 6 on the whole mask stops the robot
         self.failure: str | None = None
         self._pending_T_mc = None
+        self._arm_cloud = None  # the arm as the camera saw it at the last re-registration ({b})
         self._resume_pose = None
         self._break_pose = None
         self._sweep_start = None  # pose the current sweep began at
@@ -305,6 +356,10 @@ class MotionAwarePolicy:
             rot = rot @ rot_x(np.radians(c.plan_tilt_error_deg))
         tr = type(tr)(tr.positions[keep], rot, tr.normals[keep], tr.arc_length[keep] - tr.arc_length[keep][0])
         self.trajectory = tr
+        from russ_sim.planning import map_trajectory
+
+        self._plan_ct = map_trajectory(tr, invert(T_base_ct), 0)
+        self.beliefs = [self._rigid_belief(T_base_ct)]
         self.roll = np.zeros(len(self.trajectory.positions))
         self._roll_history = []
         self.planned_length = float(self.trajectory.arc_length[-1])
@@ -619,24 +674,79 @@ class MotionAwarePolicy:
             self.log(t, "reregister_failed", reason=str(exc))
             self.resumed.append(False)
             return self._end_sweep(t, "no arm cloud after the move")
+        self._arm_cloud = after.points
         est = reregister(after, self.T_base_ct, self.skin_template)
         T_mc = est.T_mc
+        belief = None
+        if self.config.motion_model == "parts" and len(after.points) < 100:
+            self.log(t, "reregister_failed", failure="parts", reason=f"the after-move cloud has {len(after.points)} points; need 100")
+            self.resumed.append(False)
+            return self._end_sweep(t, "too small an arm cloud after the move")
         if self.config.oracle_transform:
             T_mc = self._true_T_base_ct(info) @ invert(self.T_base_ct)
-        elif not est.result.success:
-            kind = est.result.failure
-            if kind in RECAPTURE_FAILURES and self._recaptures < MAX_RECAPTURES:
+        elif self.config.motion_model == "parts":
+            res, belief = self._register_parts(after, est)
+            failed, kind, reason = not res.success, "parts", res.reason
+            fitness, rmse = float(res.fitness.min()), float(res.rmse.max())
+            if belief is not None:
+                T_mc = belief.T_upper @ invert(self.T_base_ct)
+        else:
+            failed, kind, reason = not est.result.success, est.result.failure, est.result.reason
+            fitness, rmse = float(est.result.fitness), float(est.result.rmse)
+        if self.config.oracle_transform:
+            failed, fitness, rmse = False, float(est.result.fitness), float(est.result.rmse)
+        candidate = belief if belief is not None else (
+            self._rigid_belief(T_mc @ self.T_base_ct) if np.all(np.isfinite(T_mc)) else None)
+        if candidate is not None:  # every estimate, taken or not: the metrics' TRE of what the pipeline saw
+            self.reregistrations.append((float(t), candidate, not failed))
+        if failed:
+            if kind in RECAPTURE_FAILURES + ("parts",) and self._recaptures < MAX_RECAPTURES:
                 self._recaptures += 1
-                self.log(t, "reregister_retry", failure=kind, reason=est.result.reason, attempt=self._recaptures)
+                self.log(t, "reregister_retry", failure=kind, reason=reason, attempt=self._recaptures)
                 self._depths = []  # average fresh frames of the still arm
                 return
-            self.log(t, "reregister_failed", failure=kind, reason=est.result.reason)
+            self.log(t, "reregister_failed", failure=kind, reason=reason)
             self.resumed.append(False)
-            return self._end_sweep(t, f"re-registration failed ({kind}: {est.result.reason})")
+            return self._end_sweep(t, f"re-registration failed ({kind}: {reason})")
         self._pending_T_mc = T_mc
-        self._pending_quality = bool(est.result.success and est.result.rmse < 2e-3 and est.result.fitness > 0.9)
+        self._pending_belief = candidate
+        if self.config.oracle_transform:
+            self._pending_quality = bool(est.result.success and est.result.rmse < 2e-3 and est.result.fitness > 0.9)
+        elif belief is not None:  # each part landed (its fitness: the share of its whole template a camera sees)
+            self._pending_quality = rmse < 2e-3
+        else:
+            self._pending_quality = bool(rmse < 2e-3 and fitness > 0.9)
         self._phase_t = t
-        self.log(t, "reregistered", rmse_mm=1e3 * float(est.result.rmse), fitness=float(est.result.fitness))
+        detail = {}
+        if belief is not None:
+            flexion, rotation = belief.angles_deg
+            detail = {"flexion_deg": flexion, "rotation_deg": rotation}
+        self.log(t, "reregistered", rmse_mm=1e3 * rmse, fitness=fitness, **detail)
+
+    def _rigid_belief(self, T_base_ct: np.ndarray):
+        from russ_sim.registration.parts import ArmPose
+
+        return ArmPose.rigid(T_base_ct, self.elbow_station, self.elbow_centre, PATH_BLEND_M)
+
+    def _register_parts(self, after, est):
+        """The upper arm and the forearm registered each (registration/parts.py), from the
+        whole arm's re-registration and from the last belief (a bend leaves the upper arm,
+        and the board, where they were): the start whose parts land on more of the cloud."""
+        from russ_sim.registration.parts import ArmPose, PartsConfig, register_parts
+
+        joint = np.eye(4)
+        joint[:3, 3] = self.elbow_centre
+        starts = [self.beliefs[-1].T_upper]
+        if np.all(np.isfinite(est.T_mc)):
+            starts.insert(0, est.T_mc @ self.T_base_ct)
+        best = None
+        for init in starts:
+            res = register_parts(self.skin_template.points, self._template_parts, joint, after.points, init,
+                                 viewpoint=after.viewpoint, config=PartsConfig(blend=PATH_BLEND_M))
+            if best is None or res.fitness.min() > best.fitness.min():
+                best = res
+        belief = ArmPose(best.T[UPPER_ARM], best.T[FOREARM], self.elbow_station, self.elbow_centre, PATH_BLEND_M)
+        return best, belief
 
     def _decide_resume(self, t, marker_after) -> None:
         """Eq. 7 with the marker before and after the move; resume when e_mc < threshold."""
@@ -660,9 +770,12 @@ class MotionAwarePolicy:
         self.log(t, "e_mc", e_mc_mm=1e3 * err, resume=bool(resume), basis=basis)
         if not resume:
             return self._end_sweep(t, "e_mc above the threshold" if np.isfinite(err) else "marker not seen")
+        belief, self._pending_belief = self._pending_belief, None
+        # the break pose, carried from where the arm was believed to be to where it is now
+        resume_pose = belief.poses(self.beliefs[-1].rest_poses(self._break_pose))[0]
         p_break = self._break_pose[:3, 3]
-        shift = float(np.linalg.norm(T_mc[:3, :3] @ p_break + T_mc[:3, 3] - p_break))
-        turn = float(np.degrees(np.linalg.norm(mat_to_rotvec(T_mc[:3, :3]))))
+        shift = float(np.linalg.norm(resume_pose[:3, 3] - p_break))
+        turn = float(np.degrees(np.linalg.norm(mat_to_rotvec(resume_pose[:3, :3] @ self._break_pose[:3, :3].T))))
         if shift < FALSE_ALARM_M and turn < FALSE_ALARM_DEG:
             # no move found: the stop was a false alarm. The slice scores re-fire on the same
             # occlusion pattern (measured: 4 more false stops 10 mm apart in one case-2 episode),
@@ -672,19 +785,25 @@ class MotionAwarePolicy:
         self.T_base_ct = T_mc @ self.T_base_ct
         self.marker_before = marker_after
         # the whole path follows the phantom (rolls and arc lengths stay); resume at the break
-        from russ_sim.planning import map_trajectory
+        from russ_sim.planning import bend_trajectory, map_trajectory
 
-        self.trajectory = map_trajectory(self.trajectory, T_mc, 0)
+        if self.config.motion_model == "parts":  # each pose with its part, bent over the elbow
+            self.trajectory = bend_trajectory(self._plan_ct, belief)
+        else:
+            self.trajectory = map_trajectory(self.trajectory, T_mc, 0)
+        self.beliefs.append(belief)
         self.sweep += 1
         self.s = self._break_s
         self._last_frame_pos = None
-        self._resume_pose = T_mc @ self._break_pose
+        self._resume_pose = T_mc @ self._break_pose if self.config.motion_model == "rigid" else resume_pose
         self._trim_to_reach(t)
         if self._s_end - self.s < FRAME_STEP_M:
             return self._end_sweep(t, "break point out of the robot's reach after the move")
         p0, R0 = self._start_pose()
         hover = p0 - HOVER_M * R0[:, 2]
-        self._segment = Segment(self._target[0], self._target[1], hover, R0, t)
+        self._segment = clear_of(self._arm_cloud, self._target[0], self._target[1], hover, R0, t, RETURN_CLEARANCE_M)
+        if isinstance(self._segment, SegmentChain):
+            self.log(t, "return_around_arm", height_mm=1e3 * float(self._segment.segments[1].p0[2]))
         self._reset_triggers()
         self._enter(Phase.RETURN, t, s=self.s)
 
@@ -715,6 +834,8 @@ class MotionAwarePolicy:
         sweeps = np.array([f.sweep for f in self.frames])
         if method == "none" or not self.T_mc_list:
             return [T.copy() for T in poses]
+        if self.config.motion_model == "parts":
+            return self._stitched_parts(method, poses, sweeps)
         out = [T.copy() for T in poses]
         for k, T_mc in enumerate(self.T_mc_list[: self.sweep]):
             before = np.nonzero(sweeps <= k)[0]
@@ -733,6 +854,32 @@ class MotionAwarePolicy:
                 moved = registration_poses(moved, T_mc)
             for i, T in zip(before, moved):
                 out[i] = T
+        return out
+
+    def _stitched_parts(self, method: str, poses: list[np.ndarray], sweeps: np.ndarray) -> list[np.ndarray]:
+        """stitched_poses of the part-wise pipeline: sweep k's frames go from where the arm
+        was believed to be then (beliefs[k]) back to the rest arm and on to the last belief,
+        each with its part and bent over the elbow; 'fine' then closes each junction as
+        Eq. 8–9 do, with the bend in place of T_mc."""
+        last = self.beliefs[self.sweep]
+        out = [T.copy() for T in poses]
+        for k in range(self.sweep):
+            idx = np.nonzero(sweeps == k)[0]
+            if len(idx):
+                moved = last.poses(self.beliefs[k].rest_poses(np.stack([poses[i] for i in idx])))
+                for i, T in zip(idx, moved):
+                    out[i] = T
+        if method == "fine":
+            for k in range(self.sweep):  # each junction, the earlier frames shifted onto the later sweep's start
+                before = np.nonzero(sweeps <= k)[0]
+                after = np.nonzero(sweeps == k + 1)[0]
+                if not len(before) or not len(after):
+                    continue
+                la, fi = before[-1], after[0]
+                moved = fine_adjustment([out[i] for i in before], np.eye(4), out[la], out[fi],
+                                        self._centroid(self.frames[la]), self._centroid(self.frames[fi]))
+                for i, T in zip(before, moved):
+                    out[i] = T
         return out
 
     @staticmethod

@@ -22,6 +22,7 @@ maintained library registers articulated clouds to a labelled template.
 from __future__ import annotations
 
 from dataclasses import dataclass
+from functools import lru_cache
 from typing import NamedTuple
 
 import numpy as np
@@ -194,3 +195,145 @@ def register_parts(
     low = [name for k, name in ((UPPER_ARM, "upper arm"), (FOREARM, "forearm")) if fitness[k] < config.min_fitness]
     reason = "" if not low else (", ".join(low) + f" landed on less than {config.min_fitness:.0%} of the cloud")
     return PartsResult(np.stack(T), labels, fitness, rmse, anchor, flex, rot, not low, reason)
+
+
+@lru_cache(maxsize=1)
+def ct_elbow() -> tuple[float, np.ndarray]:
+    """(station, centre) of the elbow in the shipped CT (elbow_from_ct), read once."""
+    from russ_sim.phantom.files import load_ct
+    from russ_sim.phantom.geometry import LABELS
+
+    ct = load_ct()
+    station, joint = elbow_from_ct(ct.labels, ct.origin, ct.spacing, LABELS["bone"])
+    return station, joint[:3, 3].copy()
+
+
+def elbow_from_ct(labels: np.ndarray, origin: np.ndarray, spacing: float, bone_label: int = 4,
+                  axis_fit_m: float = 0.02) -> tuple[float, np.ndarray]:
+    """The elbow in the CT (its frame: x along the arm): (station, joint 4×4). The humerus
+    is one bone, the forearm two (radius and ulna), and over the joint they overlap: the
+    bone's cross-section grows at once where the forearm's bones begin (> 20 % from one
+    slice to the next), and splits in two where the humerus ends. The station is the
+    middle of that overlap, the joint's centre on the humerus's axis there (its slices'
+    centroids over `axis_fit_m` before the overlap, fitted by a line), the axes the CT's
+    (x along the forearm, y the flexion axis). Raises ValueError if the CT shows no such
+    overlap."""
+    from scipy import ndimage
+
+    bone = labels == bone_label
+    area = bone.sum(axis=(1, 2)).astype(float)
+    grow = [i for i in np.flatnonzero((area[1:] > 1.2 * area[:-1]) & (area[:-1] > 0)) + 1
+            if ndimage.label(bone[i])[1] == 1]  # joined to the humerus, not a bone of its own
+    if not grow:
+        raise ValueError("the CT shows no slice where the forearm's bones join the humerus")
+    start = int(grow[0])
+    end = next((k for k in range(start, len(bone)) if ndimage.label(bone[k])[1] >= 2), None)
+    if end is None:
+        raise ValueError("the CT's bones never split in two past the humerus: no forearm found")
+    i = 0.5 * (start + end)
+    station = float(origin[0] + spacing * i)
+    n_fit = max(int(round(axis_fit_m / spacing)), 2)
+    rows = np.arange(max(start - n_fit, 0), start)
+    rows = rows[area[rows] > 0]
+    if len(rows) < 2:
+        raise ValueError("the CT shows too little humerus before the elbow to find its axis")
+    cy = np.array([ndimage.center_of_mass(bone[r])[0] for r in rows])
+    cz = np.array([ndimage.center_of_mass(bone[r])[1] for r in rows])
+    jy = np.polyval(np.polyfit(rows, cy, 1), i)
+    jz = np.polyval(np.polyfit(rows, cz, 1), i)
+    joint = np.eye(4)
+    joint[:3, 3] = (station, origin[1] + spacing * jy, origin[2] + spacing * jz)
+    return station, joint
+
+
+@dataclass(frozen=True)
+class ArmPose:
+    """Where the pipeline believes the arm is, after a registration: the upper arm's and
+    the forearm's T_base_ct (each rigid) and the elbow between them (CT frame), with the
+    tissue over it bent in between. A rest CT point p maps to
+
+        q = T_upper · (J + R(w)·(p − J) + w·δ(p)),   w = smoothstep over ±blend about the station,
+
+    R(w) = R_y(−w·θ)·R_x(w·ψ) with (θ, ψ) the forearm's angles against the upper arm
+    (joint_angles), δ(p) the part of T_upper⁻¹·T_fore that those angles leave out: the map
+    is T_upper on the upper arm and exactly T_fore on the forearm, smooth between. A rigid
+    arm is ArmPose(T, T, ...)."""
+
+    T_upper: np.ndarray
+    T_fore: np.ndarray
+    station: float
+    centre: np.ndarray
+    blend: float = 0.025
+
+    @classmethod
+    def rigid(cls, T: np.ndarray, station: float, centre: np.ndarray, blend: float = 0.025) -> "ArmPose":
+        T = np.asarray(T, float)
+        return cls(T.copy(), T.copy(), station, np.asarray(centre, float), blend)
+
+    @property
+    def relative(self) -> np.ndarray:
+        return np.linalg.inv(self.T_upper) @ self.T_fore
+
+    @property
+    def angles_deg(self) -> tuple[float, float]:
+        joint = np.eye(4)
+        joint[:3, 3] = self.centre
+        return joint_angles(self.T_upper, self.T_fore, joint)
+
+    def weight(self, x: np.ndarray) -> np.ndarray:
+        t = np.clip((np.asarray(x, float) - self.station + self.blend) / (2 * self.blend), 0.0, 1.0)
+        return t * t * (3.0 - 2.0 * t)
+
+    def _turn(self, w: np.ndarray) -> np.ndarray:
+        """(N, 3, 3) R(w)·C(w): the angles' rotation, with the rest of the relative
+        rotation C = R(1)ᵀ·R_rel scaled by w as a rotation vector."""
+        from scipy.spatial.transform import Rotation
+
+        th, ps = np.radians(self.angles_deg)
+        w = np.atleast_1d(np.asarray(w, float))
+        R = Rotation.from_euler("y", -w[:, None] * th).as_matrix() @ Rotation.from_euler("x", w[:, None] * ps).as_matrix()
+        R1 = Rotation.from_euler("y", -th).as_matrix() @ Rotation.from_euler("x", ps).as_matrix()
+        rest = Rotation.from_matrix(R1.T @ self.relative[:3, :3]).as_rotvec()
+        return R @ Rotation.from_rotvec(w[:, None] * rest[None, :]).as_matrix()
+
+    def points(self, p_ct: np.ndarray) -> np.ndarray:
+        """Rest CT points (N, 3) → where the pipeline believes they are in {b}."""
+        p = np.atleast_2d(np.asarray(p_ct, float))
+        w = self.weight(p[:, 0])
+        J = self.centre
+        rel = self.relative
+        # at w = 1: R(1)·C(1) = R_rel, and J + R_rel·(p − J) + δ(p) = R_rel·p + t_rel
+        delta = rel[:3, 3] - J + rel[:3, :3] @ J
+        local = J + np.einsum("nij,nj->ni", self._turn(w), p - J) + w[:, None] * delta
+        return local @ self.T_upper[:3, :3].T + self.T_upper[:3, 3]
+
+    def rotations(self, p_ct: np.ndarray, R_ct: np.ndarray) -> np.ndarray:
+        """Rest CT orientations (N, 3, 3) at rest points (N, 3) → believed in {b}."""
+        w = self.weight(np.atleast_2d(p_ct)[:, 0])
+        return np.einsum("ij,njk,nkl->nil", self.T_upper[:3, :3], self._turn(w), R_ct)
+
+    def poses(self, T_ct: np.ndarray) -> np.ndarray:
+        """Rest CT poses (N, 4, 4) → believed in {b}."""
+        T_ct = np.asarray(T_ct, float).reshape(-1, 4, 4)
+        out = np.tile(np.eye(4), (len(T_ct), 1, 1))
+        out[:, :3, 3] = self.points(T_ct[:, :3, 3])
+        out[:, :3, :3] = self.rotations(T_ct[:, :3, 3], T_ct[:, :3, :3])
+        return out
+
+    def rest_poses(self, T_base: np.ndarray, iterations: int = 30) -> np.ndarray:
+        """The inverse of `poses`: believed {b} poses (N, 4, 4) → rest CT poses (a fixed
+        point from the upper arm's inverse; the map is a near-rigid bend, so it contracts)."""
+        T_base = np.asarray(T_base, float).reshape(-1, 4, 4)
+        inv_up = np.linalg.inv(self.T_upper)
+        q = T_base[:, :3, 3]
+        p = q @ inv_up[:3, :3].T + inv_up[:3, 3]
+        for _ in range(iterations):
+            err = q - self.points(p)
+            p = p + err @ inv_up[:3, :3].T
+            if np.abs(err).max() < 1e-12:
+                break
+        w = self.weight(p[:, 0])
+        out = np.tile(np.eye(4), (len(T_base), 1, 1))
+        out[:, :3, 3] = p
+        out[:, :3, :3] = np.einsum("nji,jk,nkl->nil", self._turn(w), inv_up[:3, :3], T_base[:, :3, :3])
+        return out
