@@ -293,7 +293,7 @@ def cmd_sweep(args: argparse.Namespace) -> int:
                      else ", ".join(e.own) or "none")
             print(f"  {name:<16} {e.summary} (default {e.default_episodes} episodes; --set/--grid: {takes})")
         default = TaskConfig()
-        print("ablation switches (TaskConfig fields for --set/--grid on confidence, motion, stitching):")
+        print("ablation switches (TaskConfig fields for --set/--grid on confidence, motion, stitching, articulated):")
         for key, what in ABLATION_SWITCHES.items():
             print(f"  {key:<24} {what}; default {label_value(getattr(default, key))}, {RULES[key].valid(default)}")
         print("own settings of the other experiments:")
@@ -354,7 +354,8 @@ def main(argv: list[str] | None = None) -> int:
                           "at once (the env's default)")
     run.set_defaults(func=cmd_run)
     sw = sub.add_parser("sweep", help="a paper experiment over many episodes (local pool or Ray), resumable, with a report")
-    sw.add_argument("experiment", nargs="?", help="segmentation, icp-convergence, icp-crop, confidence, motion, stitching")
+    sw.add_argument("experiment", nargs="?", help="segmentation, icp-convergence, icp-crop, confidence, motion, stitching, "
+                                                      "articulated")
     sw.add_argument("--episodes", type=int, default=None, help="episodes (per case/variant/arm of the experiment; "
                     "default: the experiment's own)")
     sw.add_argument("--workers", type=int, default=2, help="parallel episodes (default 2: both cores)")

@@ -59,6 +59,12 @@ def test_each_experiment_runs_tiny_and_reports(experiment, tmp_path):
             assert f"| {c} ({label}) | 1 | 1 | {'—' if emc is None else f'{emc:.2f} ± 0.00'} |" in report
     elif experiment == "stitching":
         assert res["stitch_gap_mm"]["none"] is not None and res["stitch_gap_mm"]["none"] > res["stitch_gap_mm"]["registration"]
+    elif experiment == "articulated":  # the same flexion: the part-wise pipeline follows it, no rigid fit can
+        by = {r["params"]["model"]: r["result"] for r in rows}
+        parts = by["parts"]["path_tre_mm"][0]
+        assert by["parts"]["sweep_complete"] and parts["accepted"] and parts["max"] < 2.0, parts
+        assert by["rigid"]["path_tre_mm"][0]["rigid_floor_max"] > 2.0
+        assert "| flexion | parts | 1 | 1 | 1 | 1 (100 %) |" in report
 
 
 def test_bad_input_is_refused(tmp_path):

@@ -66,7 +66,9 @@ def path_tre(policy, log, config, applied) -> list[dict | None]:
     left after the break — the last re-registration estimate after the move (taken or
     not: `accepted` says which) against the truth at that time — mean and max over its
     stations, and the mean on each part (the rest arm's station against the elbow; None
-    where the remaining path has no station). None where no estimate was made."""
+    where the remaining path has no station). A move the trigger missed (`detected`
+    False) is scored by the belief the scan went on with, from the first frame after the
+    move. None where neither applies."""
     from russ_sim.phantom import ArmPhantom
     from russ_sim.registration import skin_template
 
@@ -77,14 +79,27 @@ def path_tre(policy, log, config, applied) -> list[dict | None]:
     for k, mv in enumerate(applied):
         until = applied[k + 1].start_s if k + 1 < len(applied) else np.inf
         regs = [r for r in policy.reregistrations if mv.start_s < r[0] < until]
-        det = next((e for e in detections if e.time >= mv.start_s), None)
-        if not regs or det is None or policy._plan_ct is None:
+        det = next((e for e in detections if mv.start_s <= e.time < until), None)
+        if policy._plan_ct is None or not policy.beliefs:
             out.append(None)
             continue
-        tr, belief, accepted = regs[-1]
+        if regs and det is not None:
+            tr, belief, accepted = regs[-1]
+            s0 = float(det.detail.get("break_s", 0.0))
+        else:  # the move went unseen (or no estimate was made): the belief the scan went on with
+            tr, accepted = mv.end_s, False
+            belief = [b for b, since in zip(policy.beliefs, policy.belief_since) if since <= mv.start_s]
+            belief = belief[-1] if belief else policy.beliefs[0]
+            after = [fs for f, fs in zip(policy.frames, policy.frame_s) if f.time >= mv.end_s]
+            if not after:
+                out.append(None)
+                continue
+            s0 = float(after[0])
+        if tr > t[-1]:
+            out.append(None)
+            continue
         i = min(int(np.searchsorted(t, tr)), len(t) - 1)
         plan = policy._plan_ct
-        s0 = float(det.detail.get("break_s", 0.0))
         keep = plan.arc_length >= s0 - 1e-9
         xs = plan.positions[keep, 0]
         lo, hi = float(xs.min()), float(xs.max())
@@ -104,7 +119,8 @@ def path_tre(policy, log, config, applied) -> list[dict | None]:
         parts = {}
         for name, sel in (("upper_arm", stations < ph.params.elbow_x), ("forearm", stations >= ph.params.elbow_x)):
             parts[name] = float(err[sel].mean()) if sel.any() else None
-        out.append({"mean": float(err.mean()), "max": float(err.max()), **parts, "accepted": bool(accepted),
+        out.append({"mean": float(err.mean()), "max": float(err.max()), **parts, "detected": det is not None,
+                    "accepted": bool(accepted),
                     "rigid_floor_mean": float(floor.mean()), "rigid_floor_max": float(floor.max())})
     return out
 

@@ -89,6 +89,8 @@ ABLATION_SWITCHES = {
     "torque_noise_nm": "the joint torque sensors' noise, N·m std per read (an error source; null: the profile's)",
     "plan_tilt_error_deg": "an in-plane tilt error of every planned pose (an error source)",
     "sensor_latency_frames": "sensor frames observed one period after exposure",
+    "move_kind": "what a move does: the board (rigid), the elbow (flexion), the forearm (rotation) or all (combined)",
+    "motion_model": "the pipeline's arm after a move: one rigid body (the paper's) or two parts joined at the elbow",
 }
 
 
@@ -279,6 +281,29 @@ def _stitch_task(spec: dict, tiny: bool):
     return "fast_scan", {**settings, **spec.get("settings", {})}, None
 
 
+# the articulated arm (beyond the paper): the elbow flexes (10–30°), the forearm turns
+# (10–30°), or both with a move of the board, while the probe scans towards the elbow; the
+# paper's rigid pipeline beside the part-wise one, on the same seeds (the same moves)
+ARTICULATED_SETTINGS = {"moves": 1, "sweep_start_m": 0.18, "sweep_length_m": 0.10, "move_window_s": (10.0, 11.5),
+                        "episode_s": 60.0}
+ARTICULATED_KINDS = ("flexion", "rotation", "combined")
+MOTION_MODELS_COMPARED = ("rigid", "parts")
+
+
+def _art_episodes(n: int, tiny: bool) -> list[dict]:
+    kinds = ARTICULATED_KINDS[:1] if tiny else ARTICULATED_KINDS  # tiny: flexion only
+    return [_spec(f"{kind}-{model}-{i:03d}", SEED_BASE + 1200 + 100 * k + i, kind=kind, model=model)
+            for k, kind in enumerate(kinds) for i in range(n) for model in MOTION_MODELS_COMPARED]
+
+
+def _art_task(spec: dict, tiny: bool):
+    settings = dict(ARTICULATED_SETTINGS)
+    if tiny:
+        settings.update(sweep_start_m=0.20, sweep_length_m=0.05, move_window_s=(8.6, 8.8))
+    return "fast_scan", {**settings, **spec.get("settings", {}), "move_kind": spec["params"]["kind"],
+                         "motion_model": spec["params"]["model"]}, None
+
+
 EXPERIMENTS: dict[str, Experiment] = {e.name: e for e in (
     Experiment("segmentation", "Table I: arm / forearm segmentation, Dice and ms per image on held-out renders",
                "Dice 0.94 ± 0.04 (phantom, 633 images) / 0.95 ± 0.03 (forearm, 704); 5.3 / 5.4 ms on a GTX 1080",
@@ -300,4 +325,8 @@ EXPERIMENTS: dict[str, Experiment] = {e.name: e for e in (
     Experiment("stitching", "Stitching the sweeps before and after a move: none / registration / + fine adjustment",
                "gap and dislocation at the junction removed only by the fine adjustment", 6,
                _stitch_episodes, _env_run("stitching"), task=_stitch_task),
+    Experiment("articulated", "Articulated arm (beyond the paper): elbow flexion, forearm rotation and both with a "
+               "board move; the rigid pipeline beside the part-wise one (artery TRE, coverage, junction gap, completion)",
+               "not in the paper: it moves the phantom rigidly only", 10, _art_episodes, _env_run("articulated"),
+               task=_art_task, fixed=("move_kind", "motion_model")),
 )}

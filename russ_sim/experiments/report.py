@@ -227,8 +227,45 @@ def _stitching(rows: list[dict], out: Path) -> list[str]:
     return lines
 
 
+def _articulated(rows: list[dict], out: Path) -> list[str]:
+    from russ_sim.experiments.paper import ARTICULATED_KINDS, MOTION_MODELS_COMPARED
+
+    cells = {(k, m): [] for k in ARTICULATED_KINDS for m in MOTION_MODELS_COMPARED}
+    for r in rows:
+        cells.setdefault((r["params"]["kind"], r["params"]["model"]), []).append(r["result"])
+    lines = ["| move | pipeline | episodes | detected | resumed | complete | artery TRE, remaining path (mm) | "
+             "upper arm | forearm | TRE max | floor of any rigid fit, max | coverage | junction gap, registration / fine (mm) |",
+             "|---|---|---|---|---|---|---|---|---|---|---|---|---|"]
+    forearm = {}
+    for (kind, model), res in cells.items():
+        if not res:
+            continue
+        tre = [x["path_tre_mm"][0] for x in res if x["path_tre_mm"] and x["path_tre_mm"][0] is not None]
+        pick = lambda key: [t[key] for t in tre if t.get(key) is not None]  # noqa: E731
+        forearm[(kind, model)] = pick("forearm")
+        gap = lambda m: [x["stitch_gap_mm"][m] for x in res if x["stitch_gap_mm"][m] is not None]  # noqa: E731
+        lines.append(f"| {kind} | {model} | {len(res)} | {sum(x['moves_detected'] for x in res)} | "
+                     f"{sum(any(x['resumed']) for x in res)} | {sum(x['sweep_complete'] for x in res)} "
+                     f"({100 * np.mean([x['sweep_complete'] for x in res]):.0f} %) | {_ms(pick('mean'))} | "
+                     f"{_ms(pick('upper_arm'))} | {_ms(pick('forearm'))} | {_ms(pick('max'))} | "
+                     f"{_ms(pick('rigid_floor_max'))} | {_ms([x['coverage'] for x in res])} | "
+                     f"{_ms(gap('registration'))} / {_ms(gap('fine'))} |")
+    lines += ["", "TRE: the last re-registration's estimate after the move (taken or not) against the true bent arm, "
+                  "over the artery's stations 1 mm apart from the break to the sweep's end; per part by the elbow. "
+                  "The floor: the least-squares rigid fit of the seen skin's true motion, applied to the same "
+                  "stations — what no rigid registration can beat. Complete: the sweep reached its end."]
+    fig, ax = _figure(figsize=(7, 3.5))
+    keys = [k for k in forearm if forearm[k]]
+    ax.boxplot([forearm[k] for k in keys] or [[np.nan]], tick_labels=[f"{k}\n{m}" for k, m in keys] or ["-"])
+    ax.axhline(2.0, color="r", lw=0.8, ls="--", label="2 mm")
+    ax.set(ylabel="forearm TRE (mm)", yscale="log", title="artery TRE on the forearm after the move")
+    ax.legend(fontsize=8)
+    lines += ["", f"![forearm TRE]({_save(fig, out / 'articulated_tre.png')})"]
+    return lines
+
+
 SECTIONS = {"segmentation": _segmentation, "icp-convergence": _icp_convergence, "icp-crop": _icp_crop,
-            "confidence": _confidence, "motion": _motion, "stitching": _stitching}
+            "confidence": _confidence, "motion": _motion, "stitching": _stitching, "articulated": _articulated}
 
 
 # --- ablations: each experiment's main figures per episode, compared arm against arm ---------
@@ -266,8 +303,16 @@ def _stitch_metrics(r: dict) -> dict:
             "false stops": r["false_stops"], "sweep complete": float(r["sweep_complete"])}
 
 
+def _art_metrics(r: dict) -> dict:
+    tre = _first(r["path_tre_mm"]) or {}
+    return {"artery TRE, remaining path (mm)": tre.get("mean"), "forearm TRE (mm)": tre.get("forearm"),
+            "coverage": r["coverage"], "sweep complete": float(r["sweep_complete"]),
+            "junction gap, fine (mm)": r["stitch_gap_mm"]["fine"]}
+
+
 METRICS = {"segmentation": _seg_metrics, "icp-convergence": _icp_metrics, "icp-crop": _crop_metrics,
-           "confidence": _conf_metrics, "motion": _motion_metrics, "stitching": _stitch_metrics}
+           "confidence": _conf_metrics, "motion": _motion_metrics, "stitching": _stitch_metrics,
+           "articulated": _art_metrics}
 
 
 def _finite(v) -> bool:

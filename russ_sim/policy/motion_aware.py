@@ -234,6 +234,7 @@ class MotionAwarePolicy:
         # where the arm is believed to be after each registration (ArmPose: rigid, or bent at
         # the elbow with motion_model='parts'); [0] the initial registration's
         self.beliefs: list = []
+        self.belief_since: list[float] = []  # sim time each of beliefs took effect
         self.reregistrations: list = []  # (time, ArmPose, accepted) of every re-registration's estimate
         self._plan_ct = None  # the planned path on the rest arm, CT frame
         self.marker_before = None
@@ -360,6 +361,7 @@ class MotionAwarePolicy:
 
         self._plan_ct = map_trajectory(tr, invert(T_base_ct), 0)
         self.beliefs = [self._rigid_belief(T_base_ct)]
+        self.belief_since = [self._now]
         self.roll = np.zeros(len(self.trajectory.positions))
         self._roll_history = []
         self.planned_length = float(self.trajectory.arc_length[-1])
@@ -792,6 +794,7 @@ class MotionAwarePolicy:
         else:
             self.trajectory = map_trajectory(self.trajectory, T_mc, 0)
         self.beliefs.append(belief)
+        self.belief_since.append(float(t))
         self.sweep += 1
         self.s = self._break_s
         self._last_frame_pos = None
