@@ -264,6 +264,10 @@ def cmd_bench(args: argparse.Namespace) -> int:
         print(f"  {'episode_real_time_factor':<{width}}  {e['real_time_factor']:9.2f} x  ({e['task']}, first "
               f"{e['sim_s']:.0f} sim s as the main job: sensors in a second process, 1 thread each; inline "
               f"rendering on {i['threads']} thread(s) in the same run {i['real_time_factor']:.2f} x)")
+        a = rep["episode_articulated"]
+        print(f"  {'articulated_vs_rigid_rtf_ratio':<{width}}  {a['ratio']:9.2f} x  (first {a['sim_s']:.0f} sim s with "
+              f"the move: elbow flexion, part-wise pipeline {', '.join(f'{v:.2f}' for v in a['articulated'])} x "
+              f"against board move, rigid pipeline {', '.join(f'{v:.2f}' for v in a['rigid'])} x, in alternation)")
     b = rep["scan_budget"]
     print(f"  CPU s per simulated s while scanning ({b['task']}: camera {b['rates_hz']['camera']:.0f} Hz, "
           f"B-mode {b['rates_hz']['ultrasound']:.0f} Hz, control {b['rates_hz']['control']:.0f} Hz):")

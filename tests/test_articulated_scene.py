@@ -266,3 +266,26 @@ def test_env_bends_the_arm_smoothly_to_a_seeded_target(kind):
     env.close()
     again.close()
 
+
+
+@pytest.mark.slow
+def test_bent_arm_frames_are_the_same_in_the_sensor_process():
+    """The sensor process builds the articulated scene too, and the bend travels with
+    every state (the forearm's mocap pose): its frames of a flexion move equal the
+    in-process ones, pixel for pixel."""
+    from russ_sim.envs.scan_env import ScanEnv
+    from russ_sim.transforms import quat_to_rotvec
+
+    frames = []
+    for process in (False, True):
+        env = ScanEnv("fast_scan", move_kind="flexion", move_window_s=(0.05, 0.05), move_duration_s=(0.5, 0.5),
+                      sensor_latency_frames=1, sensor_process=process, still_every_s=0.0)
+        obs, _ = env.reset(seed=2)
+        a = np.concatenate([obs["probe_pose"][:3], quat_to_rotvec(obs["probe_pose"][3:]), [0.0]])
+        for _ in range(70):
+            obs, _, _, _, info = env.step(a)
+        assert info["articulation"][0] > 5.0  # bent by now
+        frames.append({k: obs[k].copy() for k in ("rgb", "depth", "bmode")})
+        env.close()
+    for k in ("rgb", "depth", "bmode"):
+        assert np.array_equal(frames[0][k], frames[1][k]), k

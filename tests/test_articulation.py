@@ -124,3 +124,18 @@ def test_parts_are_split_at_the_elbow_station():
 def test_an_articulation_outside_the_range_names_the_valid_one(kwargs, name):
     with pytest.raises(ValueError, match=rf"{name} must be in \["):
         Articulation(**kwargs)
+
+
+def test_the_ct_is_split_into_its_parts_at_the_elbow():
+    from russ_sim.phantom.articulation import part_volume
+    from russ_sim.phantom.files import load_ct
+
+    ct = load_ct()
+    parts = part_volume(ct.labels, ct.origin, ct.spacing, 0.0)
+    x = ct.origin[0] + ct.spacing * np.arange(ct.labels.shape[0])
+    tissue = (ct.labels > 0) & (ct.labels < 7)
+    assert np.array_equal(parts >= 0, tissue)  # every tissue voxel in a part, no air or board
+    assert (parts[x < 0] != FOREARM).all() and (parts[x >= 0] != UPPER_ARM).all()
+    # the artery runs through both: its blood voxels on either side of the elbow
+    blood = ct.labels == 6
+    assert (parts[blood] == UPPER_ARM).any() and (parts[blood] == FOREARM).any()

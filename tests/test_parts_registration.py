@@ -94,3 +94,88 @@ def test_bad_parts_input_names_what_is_valid():
         register_parts(tmpl.points, ELBOW.part(tmpl.points), JOINT, tmpl.points, np.eye(3))
     with pytest.raises(ValueError, match="reach must be > 0"):
         PartsConfig(reach=0.0)
+
+
+@pytest.mark.parametrize("flexion, rotation", [(25.0, 0.0), (20.0, 20.0)])
+def test_the_twins_camera_cloud_is_split_into_its_true_parts(flexion, rotation):
+    """The bent arm in the scene seen by the Kinect (its depth, the arm's true pixels),
+    registered part-wise with the elbow the CT's bones give: ≥ 95 % of the labelled points
+    on the part they truly belong to (each taken back to the rest arm by the true bend)."""
+    import mujoco
+
+    from russ_sim.registration import camera_cloud
+    from russ_sim.registration.parts import ct_elbow
+    from russ_sim.scene import SceneConfig, build_model, park_robot, reset_to_home
+    from russ_sim.scene.articulated import forearm_mocap_pose
+    from russ_sim.scene.render import RGBDRenderer
+    from russ_sim.sensors.camera import camera_pose, intrinsics
+
+    m = build_model(SceneConfig(articulated=True))
+    d = mujoco.MjData(m)
+    reset_to_home(m, d)
+    park_robot(m, d)
+    art = Articulation(flexion, rotation)
+    d.mocap_pos[1], d.mocap_quat[1] = forearm_mocap_pose(d.mocap_pos[0], d.mocap_quat[0], ELBOW.forearm_transform(art))
+    mujoco.mj_forward(m, d)
+    renderer = RGBDRenderer(m, 384, 512)
+    try:
+        _, depth = renderer.render(d, "kinect")
+        seg = renderer.render_segmentation(d, "kinect")
+    finally:
+        renderer.close()
+    T_cam = camera_pose(m, d)
+    cloud = camera_cloud(depth, intrinsics(m, "kinect", 512, 384), seg == m.geom("skin").id, T_cam)
+    bid = m.body("phantom").id
+    T_ph = np.eye(4)
+    T_ph[:3, :3], T_ph[:3, 3] = d.xmat[bid].reshape(3, 3), d.xpos[bid]
+    in_ph = (cloud.points - T_ph[:3, 3]) @ T_ph[:3, :3]
+    truth = ELBOW.part(ELBOW.rest(in_ph, art))
+    station, centre = ct_elbow()
+    joint = np.eye(4)
+    joint[:3, 3] = centre
+    tmpl = skin_template()
+    init = T_ph.copy()
+    init[:3, 3] += [0.003, -0.002, 0.0]  # the board did not move; the last registration was off by a few mm
+    res = register_parts(tmpl.points, np.where(tmpl.points[:, 0] < station, UPPER_ARM, FOREARM), joint,
+                         cloud.points, init, viewpoint=cloud.viewpoint)
+    assert res.success, res.reason
+    labelled = res.labels >= 0
+    assert labelled.mean() > 0.95
+    right = np.mean(res.labels[labelled] == truth[labelled])
+    assert right >= 0.95, right
+    assert res.flexion_deg == pytest.approx(flexion, abs=1.5) and res.rotation_deg == pytest.approx(rotation, abs=3.0)
+
+
+def test_the_elbow_is_found_in_the_cts_bones():
+    """From the CT's bone voxels alone: the station within a voxel of the generator's
+    elbow, the centre within 1 mm of the humerus's axis there (Elbow.centre)."""
+    from russ_sim.registration.parts import ct_elbow
+
+    station, centre = ct_elbow()
+    assert abs(station - PH.params.elbow_x) <= 0.0005
+    assert np.linalg.norm(centre - ELBOW.centre) < 0.001
+
+
+def test_arm_pose_is_each_part_rigid_and_smooth_between():
+    from russ_sim.registration.parts import ArmPose
+
+    T_up = _board_move(5)
+    T_fore = T_up @ ELBOW.forearm_transform(Articulation(20.0, 15.0))
+    T_fore[:3, 3] += [0.001, -0.0005, 0.0007]  # a forearm estimate not exactly about the joint
+    arm = ArmPose(T_up, T_fore, PH.params.elbow_x, ELBOW.centre, 0.025)
+    xs = np.linspace(-0.2, 0.2, 801)
+    line = PH.artery_centerline(xs)
+    q = arm.points(line)
+    up, fore = xs < -0.025, xs > 0.025
+    assert np.allclose(q[up], line[up] @ T_up[:3, :3].T + T_up[:3, 3], atol=1e-12)
+    assert np.allclose(q[fore], line[fore] @ T_fore[:3, :3].T + T_fore[:3, 3], atol=1e-12)
+    steps = np.linalg.norm(np.diff(q, axis=0), axis=1)
+    assert steps.max() < 2.0 * np.linalg.norm(np.diff(line, axis=0), axis=1).max()  # no jump over the blend
+    # poses there and back
+    T = np.tile(np.eye(4), (len(xs), 1, 1))
+    T[:, :3, 3] = line
+    T[:, :3, :3] = Rotation.from_euler("x", np.linspace(-0.3, 0.3, len(xs))[:, None]).as_matrix()
+    back = arm.rest_poses(arm.poses(T))
+    assert np.abs(back - T).max() < 1e-9
+    rigid = ArmPose.rigid(T_up, 0.0, ELBOW.centre)
+    assert np.allclose(rigid.poses(T), T_up @ T, atol=1e-12)

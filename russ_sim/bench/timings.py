@@ -168,12 +168,12 @@ def component_timings(repeats: int = 10) -> dict:
 
 
 def episode_real_time_factor(task: str = "motion_aware_scan", sim_s: float = 20.0, seed: int = 0,
-                             threads: int | None = None, sensors: str = "process") -> dict:
+                             threads: int | None = None, sensors: str = "process", **settings) -> dict:
     """The first `sim_s` of the main job's episode (hand–eye, registration, approach and
     scanning at the task's sensor rates): simulated seconds per wall second of the loop.
     sensors: "process" (the main job's default: frames one period late, rendered in a
     second process, one thread per library in each) or "inline" (rendered in this
-    process on `threads` cores, default all)."""
+    process on `threads` cores, default all). settings: TaskConfig overrides."""
     from russ_sim.episode import run_episode
     from russ_sim.config import load_task
     from russ_sim.threads import cpu_count
@@ -181,11 +181,29 @@ def episode_real_time_factor(task: str = "motion_aware_scan", sim_s: float = 20.
     if sensors not in ("process", "inline"):
         raise ValueError(f"sensors must be 'process' or 'inline', got {sensors!r}")
     overrides = dict(sensor_latency_frames=1, sensor_process=True) if sensors == "process" else {}
+    overrides.update(settings)
     threads = (1 if sensors == "process" else cpu_count()) if threads is None else threads
     s = run_episode(seed=seed, config=load_task(task, **overrides), progress=False, record=False, max_sim_s=sim_s,
                     threads=threads).summary
     return {"task": task, "sim_s": s["sim_time_s"], "real_time_factor": s["real_time_factor"], "threads": threads,
-            "sensors": sensors}
+            "sensors": sensors, **({"settings": settings} if settings else {})}
+
+
+# the main job's first 40 s hold its move (seed 0: at 24.2 s) and the re-registration: the articulated arm's
+# episode bends the elbow where the rigid one moves the board, on the same seed and times
+ARTICULATED_BENCH = {"move_kind": "flexion", "motion_model": "parts"}
+
+
+def articulated_vs_rigid(sim_s: float = 40.0, pairs: int = 2) -> dict:
+    """The main job's episode with the articulated arm against the rigid one: real-time
+    factors of `pairs` episodes each, run in alternation (a load change weighs on both),
+    and the ratio of their medians (articulated / rigid)."""
+    rigid, bent = [], []
+    for _ in range(pairs):
+        rigid.append(episode_real_time_factor(sim_s=sim_s)["real_time_factor"])
+        bent.append(episode_real_time_factor(sim_s=sim_s, **ARTICULATED_BENCH)["real_time_factor"])
+    return {"sim_s": sim_s, "settings": ARTICULATED_BENCH, "rigid": rigid, "articulated": bent,
+            "ratio": float(np.median(bent) / np.median(rigid))}
 
 
 def rate_budget(timings: dict, task: str = "motion_aware_scan") -> dict:
@@ -253,6 +271,7 @@ def write_bench(path: Path, repeats: int = 10, episode_s: float = 20.0) -> dict:
         # the main job's way, and inline rendering as the baseline of the same run
         "episode": episode_real_time_factor(sim_s=episode_s) if episode_s > 0 else None,
         "episode_inline": episode_real_time_factor(sim_s=episode_s, sensors="inline") if episode_s > 0 else None,
+        "episode_articulated": articulated_vs_rigid() if episode_s > 0 else None,
         "scan_budget": rate_budget(t),
         "settings": {"repeats": repeats, "torch_threads": 1, "numba_threads": 1, "camera": "512x384", "bmode": "375x550",
                      "inference": str(inference_dtype()).removeprefix("torch."),

@@ -83,30 +83,37 @@ def sample_moves(rng: np.random.Generator, config: TaskConfig, start: PlanarPose
     return moves
 
 
-def pose_at(moves: list[PhantomMove], initial: PlanarPose, t: float) -> tuple[PlanarPose, bool]:
-    """Phantom pose at sim time t, and whether it is moving then."""
-    pose = initial
+def _progress(moves: list[PhantomMove], t: float) -> tuple[PhantomMove | None, float | None]:
+    """The last move begun by sim time t and its minimum-jerk progress s then (None once
+    it has ended); (None, None) before the first."""
+    last = None
     for mv in moves:
         if t < mv.start_s:
             break
         if t < mv.end_s:
-            s = minimum_jerk((t - mv.start_s) / mv.duration_s)
-            b, a = mv.before, mv.after
-            return PlanarPose(b.x + s * (a.x - b.x), b.y + s * (a.y - b.y), b.yaw + s * (a.yaw - b.yaw)), True
-        pose = mv.after
-    return pose, False
+            return mv, minimum_jerk((t - mv.start_s) / mv.duration_s)
+        last = mv
+    return last, None
+
+
+def pose_at(moves: list[PhantomMove], initial: PlanarPose, t: float) -> tuple[PlanarPose, bool]:
+    """Phantom pose at sim time t, and whether it is moving then."""
+    mv, s = _progress(moves, t)
+    if mv is None:
+        return initial, False
+    if s is None:
+        return mv.after, False
+    b, a = mv.before, mv.after
+    return PlanarPose(b.x + s * (a.x - b.x), b.y + s * (a.y - b.y), b.yaw + s * (a.yaw - b.yaw)), True
 
 
 def bend_at(moves: list[PhantomMove], t: float) -> Articulation:
     """The arm's articulation at sim time t (rest before the first move)."""
-    bend = Articulation()
-    for mv in moves:
-        if t < mv.start_s:
-            break
-        if t < mv.end_s:
-            s = minimum_jerk((t - mv.start_s) / mv.duration_s)
-            b, a = mv.bend_before, mv.bend_after
-            return Articulation(b.flexion_deg + s * (a.flexion_deg - b.flexion_deg),
-                                b.rotation_deg + s * (a.rotation_deg - b.rotation_deg))
-        bend = mv.bend_after
-    return bend
+    mv, s = _progress(moves, t)
+    if mv is None:
+        return Articulation()
+    if s is None:
+        return mv.bend_after
+    b, a = mv.bend_before, mv.bend_after
+    return Articulation(b.flexion_deg + s * (a.flexion_deg - b.flexion_deg),
+                        b.rotation_deg + s * (a.rotation_deg - b.rotation_deg))

@@ -79,6 +79,7 @@ class ScanEnv(gym.Env):
         self._aruco = self.model.body("aruco").id
         self._mocap = int(self.model.body("phantom").mocapid[0])
         self._forearm = None  # (body id, mocap id, the elbow, the heightfields' cutter) of an articulated arm
+        self._rest_markers = None
         if self.articulated:
             from russ_sim.scene.articulated import FOREARM_BODY, ArmJoint, CutHeightfields
 
@@ -219,7 +220,8 @@ class ScanEnv(gym.Env):
         cam, still = (None if x is None else x.config for x in (self.camera, self.still_camera))
         self._server = SensorServer(cam, still, self.ultrasound.config, self.config.ground_truth_masks,
                                     None if self.camera is None else self.camera.K,
-                                    None if self.still_camera is None else self.still_camera.K)
+                                    None if self.still_camera is None else self.still_camera.K,
+                                    scene=SceneConfig(articulated=self.articulated))
 
     def reset(self, *, seed: int | None = None, options: dict | None = None):
         if self._server is not None and not self._server.alive:
@@ -324,6 +326,19 @@ class ScanEnv(gym.Env):
     def bend(self) -> Articulation:
         """Ground truth: the arm's articulation now (rest for the rigid arm)."""
         return bend_at(self._moves, float(self.data.time))
+
+    def part_markers(self) -> np.ndarray:
+        """Ground truth (2, 3): the upper arm's and the forearm's markers in {b} (sites on
+        the skin over the artery, 150 mm either side of the elbow; russ_sim.scene.articulated),
+        each carried by its part (in the rigid scene, both by the phantom)."""
+        from russ_sim.scene.articulated import PART_MARKER_X, part_marker_rest
+
+        if self._forearm is not None:
+            return np.stack([self.data.site_xpos[self.model.site(n).id] for n in ("upper_arm_marker", "forearm_marker")])
+        if self._rest_markers is None:
+            self._rest_markers = np.array([part_marker_rest(-PART_MARKER_X), part_marker_rest(PART_MARKER_X)])
+        R = self.data.xmat[self._phantom_body].reshape(3, 3)
+        return self._rest_markers @ R.T + self.data.xpos[self._phantom_body]
 
     def forearm_pose(self) -> np.ndarray:
         """Ground truth (7,) pose of the forearm in {b}: of its body in the articulated
@@ -531,6 +546,7 @@ class ScanEnv(gym.Env):
             "phantom_pose": self.phantom_pose(),
             "forearm_pose": self.forearm_pose(),
             "articulation": np.array([self.bend().flexion_deg, self.bend().rotation_deg]),  # deg: flexion, rotation
+            "part_markers": self.part_markers(),
             "phantom_moving": self.phantom_moving(),
             "moves_applied": started,
             "contact_force": contact,

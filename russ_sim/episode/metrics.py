@@ -68,7 +68,7 @@ def path_tre(policy, log, config, applied) -> list[dict | None]:
     stations, and the mean on each part (the rest arm's station against the elbow; None
     where the remaining path has no station). A move the trigger missed (`detected`
     False) is scored by the belief the scan went on with, from the first frame after the
-    move. None where neither applies."""
+    move began, against the truth once it ended. None where neither applies."""
     from russ_sim.phantom import ArmPhantom
     from russ_sim.registration import skin_template
 
@@ -90,7 +90,7 @@ def path_tre(policy, log, config, applied) -> list[dict | None]:
             tr, accepted = mv.end_s, False
             belief = [b for b, since in zip(policy.beliefs, policy.belief_since) if since <= mv.start_s]
             belief = belief[-1] if belief else policy.beliefs[0]
-            after = [fs for f, fs in zip(policy.frames, policy.frame_s) if f.time >= mv.end_s]
+            after = [fs for f, fs in zip(policy.frames, policy.frame_s) if f.time >= mv.start_s]
             if not after:
                 out.append(None)
                 continue
@@ -143,7 +143,7 @@ def episode_summary(seed, config, env, policy, log, us_gt, sim_time, wall_loop, 
     false_stops = len(detections) - detected
     # e_mc per applied move: the first re-registration after the move began (a false
     # alarm's e_mc before it belongs to no move), from the detected and the true marker
-    e_meas, e_true = [], []
+    e_meas, e_true, e_parts = [], [], []
     emc_events = [e for e in policy.events if e.kind == "e_mc"]  # one per T_mc, in order
     for mv in applied:
         k = next((k for k, ev in enumerate(emc_events) if ev.time > mv.start_s), None)
@@ -154,6 +154,18 @@ def episode_summary(seed, config, env, policy, log, us_gt, sim_time, wall_loop, 
         i1 = min(int(np.searchsorted(t, emc_events[k].time)), len(t) - 1)
         p0, p1 = log["marker"][i0], log["marker"][i1]
         e_true.append(1e3 * float(np.linalg.norm(p1 - (T_mc[:3, :3] @ p0 + T_mc[:3, 3]))))
+        # Eq. 7 at each part's ground-truth marker, with the motion the pipeline believes:
+        # from the belief in force before the move to its estimate after it
+        regs = [r for r in policy.reregistrations if r[0] <= emc_events[k].time and r[0] > mv.start_s]
+        before = [b for b, since in zip(policy.beliefs, policy.belief_since) if since <= mv.start_s]
+        if regs and before:
+            m0, m1 = log["part_markers"][i0], log["part_markers"][i1]
+            pose0 = np.tile(np.eye(4), (2, 1, 1))
+            pose0[:, :3, 3] = m0
+            moved = regs[-1][1].poses(before[-1].rest_poses(pose0))[:, :3, 3]
+            e_parts.append([1e3 * float(v) for v in np.linalg.norm(m1 - moved, axis=1)])
+        else:
+            e_parts.append(None)
         e = policy.e_mc_list[k]
         e_meas.append(1e3 * e if np.isfinite(e) else None)
     # coverage of the planned artery length (phantom x, true pose at planning time)
@@ -219,6 +231,7 @@ def episode_summary(seed, config, env, policy, log, us_gt, sim_time, wall_loop, 
         "detection_delay_s": delays,
         "e_mc_mm": e_meas,
         "e_mc_true_mm": e_true,
+        "e_mc_parts_true_mm": e_parts,
         "path_tre_mm": path_tre(policy, log, config, applied),
         "resumed": list(policy.resumed),
         "sweep_complete": bool(policy.sweep_complete),

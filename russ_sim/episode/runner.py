@@ -17,7 +17,7 @@ from russ_sim.episode.metrics import episode_summary
 from russ_sim.episode.outputs import write_outputs
 
 # info keys that carry ground truth: hidden from the policy (tests check it never needs them)
-GROUND_TRUTH_INFO = ("phantom_pose", "forearm_pose", "articulation", "phantom_moving", "moves_applied", "contact_force", "vessel_in_view",
+GROUND_TRUTH_INFO = ("phantom_pose", "forearm_pose", "articulation", "part_markers", "phantom_moving", "moves_applied", "contact_force", "vessel_in_view",
                      "vessel_mask", "coupled", "reward_terms", "marker_position", "arm_mask", "robot_mask")
 
 
@@ -100,7 +100,7 @@ def run_episode(seed: int = 0, config: TaskConfig | None = None, out_dir: Path |
     wall_start = time.perf_counter()
     limit = min(config.episode_s, max_sim_s or np.inf)
     trace = {k: [] for k in ("time", "contact_force", "probe", "phantom", "marker", "force_cmd", "phase",
-                              "vessel_in_view", "moving", "articulation")}
+                              "vessel_in_view", "moving", "articulation", "part_markers")}
     us_gt = {}  # step time → (vessel fully in view, phantom pose) for the US frames the policy keeps
     bar = None
     if progress:
@@ -125,6 +125,7 @@ def run_episode(seed: int = 0, config: TaskConfig | None = None, out_dir: Path |
         trace["probe"].append(obs["probe_pose"][:3].copy())
         trace["phantom"].append(info["phantom_pose"].copy())
         trace["articulation"].append(info["articulation"].copy())
+        trace["part_markers"].append(info["part_markers"].copy())
         trace["marker"].append(info["marker_position"].copy())
         trace["force_cmd"].append(action[6])
         trace["phase"].append(policy.phase.value)

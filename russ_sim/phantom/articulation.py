@@ -160,3 +160,15 @@ class Elbow:
     def artery_centerline(self, x_rest: np.ndarray, art: Articulation) -> np.ndarray:
         """The artery's centreline (N, 3) at rest stations x, articulated."""
         return self.articulate(self.phantom.artery_centerline(np.asarray(x_rest, dtype=float)), art)
+
+
+def part_volume(labels: np.ndarray, origin: np.ndarray, spacing: float, station: float,
+                tissue: tuple[int, ...] = (1, 2, 3, 4, 5, 6)) -> np.ndarray:
+    """The "CT" label volume split into the parts: int8 per voxel, UPPER_ARM or FOREARM for
+    the arm's tissues (skin to blood) by the voxel's rest station against the elbow's, −1
+    for air and the board. The B-mode reads the one rest volume through the bend (a
+    pixel's rest point); this is the volume each part's rigid share of it comes from."""
+    x = origin[0] + spacing * np.arange(labels.shape[0])
+    out = np.where(np.isin(labels, tissue), np.int8(UPPER_ARM), np.int8(-1)).astype(np.int8)
+    out[(x >= station)[:, None, None] & (out >= 0)] = FOREARM
+    return out

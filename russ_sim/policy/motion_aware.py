@@ -56,7 +56,12 @@ RECAPTURE_FAILURES = ("residual", "overlap", "ambiguous-axis", "no-hypothesis")
 # The pipeline's bend zone over the elbow (motion_model='parts'): the registration leaves
 # it out of the part fits, the path blends between the parts over it (ours)
 PATH_BLEND_M = 0.025
-RETURN_CLEARANCE_M = 0.025  # the probe's face stays this far from the seen arm on its way back (under HOVER_M)
+RETURN_CLEARANCE_M = 0.05  # the probe's face keeps this far from the seen arm on its way back ...
+RETURN_APPROACH_M = 0.06  # ... but for the last stretch to the hover pose
+RETURN_HEIGHT_M = 0.10  # a move around the arm passes this high above its highest point
+# the arm's cloud keeps points up to this above the board with motion_model='parts': the
+# forearm flexed 40° (the twin's limit) rises to 0.22 m (0.25 m · sin 40° + its 0.06 m)
+BENT_ARM_MAX_HEIGHT_M = 0.25
 RESUME_BLEND_M = 0.005  # after a move, the scan blends from the break pose into the plan over this path length
 
 
@@ -129,19 +134,20 @@ class SegmentChain:
 
 def clear_of(points: np.ndarray | None, p0, R0, p1, R1, t0, clearance: float):
     """A move from (p0, R0) to (p1, R1) that keeps the probe's face `clearance` from the
-    arm as the camera saw it (points, {b}): the straight Segment where it does; else up
-    to `clearance` above the arm's highest point, across, and down (ours: the arm may
-    have been bent up into the way)."""
+    arm (points, {b}) until it nears p1 (the last RETURN_APPROACH_M
+    are the landing's): the straight Segment where it does; else up to RETURN_HEIGHT_M
+    above the arm's highest point, across, and down (ours: the arm may have been bent up
+    into the way; the impedance law lags its target by up to ~3 cm in a fast move)."""
     direct = Segment(p0, R0, p1, R1, t0)
     if points is None or not len(points):
         return direct
     from scipy.spatial import cKDTree
 
-    tree = cKDTree(points)
     samples = np.array([direct.at(t0 + u * direct.duration)[0] for u in np.linspace(0.0, 1.0, 60)])
-    if tree.query(samples)[0].min() >= clearance:
+    samples = samples[np.linalg.norm(samples - p1, axis=1) > RETURN_APPROACH_M]
+    if not len(samples) or cKDTree(points).query(samples)[0].min() >= clearance:
         return direct
-    z = max(float(points[:, 2].max()) + clearance + HOVER_M, p0[2], p1[2])
+    z = max(float(points[:, 2].max()) + RETURN_HEIGHT_M, p0[2], p1[2])
     up0, up1 = np.array([*p0[:2], z]), np.array([*p1[:2], z])
     a = Segment(p0, R0, up0, R0, t0)
     b = Segment(up0, R0, up1, R1, t0 + a.duration)
@@ -200,6 +206,13 @@ class MotionAwarePolicy:
         # The elbow, from the CT's bones (the template's anatomy): where the arm may bend
         self.elbow_station, self.elbow_centre = ct_elbow()
         self._template_parts = np.where(self.skin_template.points[:, 0] < self.elbow_station, UPPER_ARM, FOREARM)
+        # each part's own template: a start for the part-wise registration where the whole
+        # arm's no longer matches the bent cloud
+        from russ_sim.registration.clouds import TemplateCloud
+
+        self._part_templates = [TemplateCloud(self.skin_template.points[self._template_parts == k],
+                                              self.skin_template.normals[self._template_parts == k])
+                                for k in (UPPER_ARM, FOREARM)]
         self._trigger_config = trigger_config(config, control_dt)
         self.trigger = MotionTrigger(segmenter, self._trigger_config)
         # Eq. 6 on the whole mask only: used once a stop turned out to be a false alarm
@@ -257,7 +270,6 @@ class MotionAwarePolicy:
         self._whole_mask_only = False  # after a false alarm only Eq. 6 on the whole mask stops the robot
         self.failure: str | None = None
         self._pending_T_mc = None
-        self._arm_cloud = None  # the arm as the camera saw it at the last re-registration ({b})
         self._resume_pose = None
         self._break_pose = None
         self._sweep_start = None  # pose the current sweep began at
@@ -324,6 +336,11 @@ class MotionAwarePolicy:
 
         arm, _ = self._arm_masks(obs, info)
         depth = average_depth(self._depths) if self._depths else obs["depth"]
+        if self.config.motion_model == "parts":  # a bent forearm rises above the rigid arm's 0.1 m
+            from russ_sim.registration.clouds import CameraCloudConfig
+
+            return camera_cloud(depth, self.K, np.asarray(arm, bool), self.T_base_camera,
+                                CameraCloudConfig(max_height=BENT_ARM_MAX_HEIGHT_M))
         return camera_cloud(depth, self.K, np.asarray(arm, bool), self.T_base_camera)
 
     def _marker(self, still, t):
@@ -676,7 +693,6 @@ class MotionAwarePolicy:
             self.log(t, "reregister_failed", reason=str(exc))
             self.resumed.append(False)
             return self._end_sweep(t, "no arm cloud after the move")
-        self._arm_cloud = after.points
         est = reregister(after, self.T_base_ct, self.skin_template)
         T_mc = est.T_mc
         belief = None
@@ -697,8 +713,8 @@ class MotionAwarePolicy:
             fitness, rmse = float(est.result.fitness), float(est.result.rmse)
         if self.config.oracle_transform:
             failed, fitness, rmse = False, float(est.result.fitness), float(est.result.rmse)
-        candidate = belief if belief is not None else (
-            self._rigid_belief(T_mc @ self.T_base_ct) if np.all(np.isfinite(T_mc)) else None)
+        found = est.result.failure != "no-hypothesis" and np.all(np.isfinite(T_mc))  # a pose at all, good or not
+        candidate = belief if belief is not None else (self._rigid_belief(T_mc @ self.T_base_ct) if found else None)
         if candidate is not None:  # every estimate, taken or not: the metrics' TRE of what the pipeline saw
             self.reregistrations.append((float(t), candidate, not failed))
         if failed:
@@ -731,22 +747,28 @@ class MotionAwarePolicy:
         return ArmPose.rigid(T_base_ct, self.elbow_station, self.elbow_centre, PATH_BLEND_M)
 
     def _register_parts(self, after, est):
-        """The upper arm and the forearm registered each (registration/parts.py), from the
-        whole arm's re-registration and from the last belief (a bend leaves the upper arm,
-        and the board, where they were): the start whose parts land on more of the cloud."""
-        from russ_sim.registration.parts import ArmPose, PartsConfig, register_parts
+        """The upper arm and the forearm registered each (registration/parts.py), from
+        several starts: the whole arm's re-registration, each part's own (a bent arm
+        matches no rigid template whole; the part that moved with the board does), and
+        the last belief (a bend leaves the upper arm, and the board, where they were). The
+        start whose parts land on more of the cloud wins."""
+        from russ_sim.registration import reregister
+        from russ_sim.registration.parts import ArmPose, PartsConfig, best_fit, register_parts
 
         joint = np.eye(4)
         joint[:3, 3] = self.elbow_centre
-        starts = [self.beliefs[-1].T_upper]
-        if np.all(np.isfinite(est.T_mc)):
-            starts.insert(0, est.T_mc @ self.T_base_ct)
-        best = None
-        for init in starts:
-            res = register_parts(self.skin_template.points, self._template_parts, joint, after.points, init,
-                                 viewpoint=after.viewpoint, config=PartsConfig(blend=PATH_BLEND_M))
-            if best is None or res.fitness.min() > best.fitness.min():
-                best = res
+        starts = []
+        for k, e in [(None, est)] + [(k, reregister(after, self.beliefs[-1].T_upper if k == UPPER_ARM
+                                                     else self.beliefs[-1].T_fore, self._part_templates[k]))
+                                     for k in (UPPER_ARM, FOREARM)]:
+            if e.result.failure != "no-hypothesis" and np.all(np.isfinite(e.T_base_ct)):
+                starts.append(e.T_base_ct)  # a template pose that fits the whole arm, or one part
+        starts.append(self.beliefs[-1].T_upper)
+        results = [register_parts(self.skin_template.points, self._template_parts, joint, after.points, init,
+                                  viewpoint=after.viewpoint, template_normals=self.skin_template.normals,
+                                  config=PartsConfig(blend=PATH_BLEND_M)) for init in starts]
+        # the start whose parts land best, the least residual among near ties
+        best = best_fit([(float(r.fitness.min()), float(r.rmse.max())) for r in results], results)
         belief = ArmPose(best.T[UPPER_ARM], best.T[FOREARM], self.elbow_station, self.elbow_centre, PATH_BLEND_M)
         return best, belief
 
@@ -804,7 +826,10 @@ class MotionAwarePolicy:
             return self._end_sweep(t, "break point out of the robot's reach after the move")
         p0, R0 = self._start_pose()
         hover = p0 - HOVER_M * R0[:, 2]
-        self._segment = clear_of(self._arm_cloud, self._target[0], self._target[1], hover, R0, t, RETURN_CLEARANCE_M)
+        # the arm as registered (the template placed where the belief puts it): the camera's
+        # cloud may miss what rises out of its height filter
+        arm = belief.points(self.skin_template.points)
+        self._segment = clear_of(arm, self._target[0], self._target[1], hover, R0, t, RETURN_CLEARANCE_M)
         if isinstance(self._segment, SegmentChain):
             self.log(t, "return_around_arm", height_mm=1e3 * float(self._segment.segments[1].p0[2]))
         self._reset_triggers()

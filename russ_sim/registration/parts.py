@@ -9,7 +9,9 @@ The observed cloud knows nothing. `register_parts` finds each part's pose in it:
    the part that fits better is the anchor.
 2. The other part turns about the elbow: hypotheses of flexion about the elbow's axis and
    rotation about the forearm's axis, through the anchor's elbow, scored by the share of
-   the part's points that land on the cloud; ICP from the best.
+   the part's points that land on the cloud; ICP from the best of a few distinct basins
+   (the forearm is nearly round, so a wrong turn about its axis can land almost as
+   well), the one landing best, then with the least residual, kept.
 3. Each observed point goes to the part whose placed template is nearest, and each part is
    refined by ICP on its own points.
 
@@ -41,7 +43,8 @@ class PartsConfig:
     reach: a placed template point within this of the cloud counts as landed (m), and an
     observed point farther than it from both parts is left unlabelled (-1).
     min_fitness: each part's final fitness (landed share of its template) must reach it.
-    refinements: rounds of labelling and per-part ICP."""
+    refinements: rounds of labelling and per-part ICP. basins: how many of the search's
+    best hypotheses (at least 10° of flexion or 20° of rotation apart) are refined."""
 
     blend: float = 0.025
     flexion_deg: float = 45.0
@@ -50,6 +53,7 @@ class PartsConfig:
     reach: float = 0.005
     min_fitness: float = 0.3
     refinements: int = 2
+    basins: int = 3
     icp: RegistrationConfig = RegistrationConfig()
 
     def __post_init__(self) -> None:
@@ -63,6 +67,8 @@ class PartsConfig:
             raise ValueError(f"min_fitness must be in [0, 1], got {self.min_fitness!r}")
         if self.refinements < 0:
             raise ValueError(f"refinements must be >= 0, got {self.refinements!r}")
+        if self.basins < 1:
+            raise ValueError(f"basins must be >= 1, got {self.basins!r}")
 
 
 class PartsResult(NamedTuple):
@@ -103,6 +109,17 @@ def _landed(points: np.ndarray, T: np.ndarray, tree: cKDTree, reach: float) -> f
     return float(np.mean(np.isfinite(d)))
 
 
+LANDED_TIE = 0.03  # landed shares this close count as one: the residual decides between them
+
+
+def best_fit(scores: list[tuple[float, float]], items: list):
+    """The item of the best (landed share, residual): the least residual among those
+    landing within LANDED_TIE of the best share."""
+    top = max(landed for landed, _ in scores)
+    near = [i for i, (landed, _) in enumerate(scores) if landed >= top - LANDED_TIE]
+    return items[min(near, key=lambda i: scores[i][1])]
+
+
 def _fit(part_pts: np.ndarray, target: o3d.geometry.PointCloud, init: np.ndarray, config: RegistrationConfig):
     T, rmse, fitness, _ = icp(to_cloud(part_pts), target, init, config)
     return T, rmse, fitness
@@ -116,13 +133,17 @@ def register_parts(
     init: np.ndarray,
     *,
     viewpoint: np.ndarray | None = None,
+    template_normals: np.ndarray | None = None,
     config: PartsConfig = PartsConfig(),
 ) -> PartsResult:
     """Each part's T_target_template. template (N, 3) with template_parts (N,) (UPPER_ARM
     or FOREARM), joint: the elbow's frame in the template (4×4, see _about_joint);
     target (M, 3): the observed cloud; init: a pose of the whole template in it (4×4).
-    viewpoint: where the target was seen from (normals). A part that lands on too little
-    of the cloud gives success False with the reason."""
+    viewpoint: where the target was seen from (normals). template_normals (N, 3): with a
+    viewpoint, a part's fitness counts only its template points that face the viewpoint
+    once placed (a camera sees one side of a part, and a bent part turns more of its
+    template away); without, all. A part that lands on too little of the cloud gives
+    success False with the reason."""
     src = as_points(template, "template")
     tgt = as_points(target, "target")
     parts = np.asarray(template_parts)
@@ -137,6 +158,12 @@ def register_parts(
     along = (src - joint[:3, 3]) @ joint[:3, 0]
     rigid = np.abs(along) > config.blend
     part_pts = [src[(parts == k) & rigid] for k in (UPPER_ARM, FOREARM)]
+    facing = [None, None]  # per part: the template normals for the fitness's visibility test
+    if template_normals is not None and viewpoint is not None:
+        nrm = as_points(template_normals, "template_normals")
+        if nrm.shape != src.shape:
+            raise ValueError(f"template_normals must be {src.shape}, got {nrm.shape}")
+        facing = [nrm[(parts == k) & rigid] for k in (UPPER_ARM, FOREARM)]
     for k, name in ((UPPER_ARM, "upper arm"), (FOREARM, "forearm")):
         if len(part_pts[k]) < 100:
             raise ValueError(f"the template's {name} has {len(part_pts[k])} points outside the elbow's blend; need >= 100")
@@ -153,15 +180,26 @@ def register_parts(
 
     # the other part about the anchor's elbow: T_other = T_anchor · about(joint, ±θ, ±ψ)
     invert = other == UPPER_ARM  # the upper arm turns by the inverse
-    best, best_score = None, -1.0
+    grid = []
     for th in np.arange(-config.flexion_deg, config.flexion_deg + 1e-9, config.step_deg):
         for ps in np.arange(-config.rotation_deg, config.rotation_deg + 1e-9, config.step_deg):
             rel = _about_joint(joint, th, ps)
             Th = T[anchor] @ (np.linalg.inv(rel) if invert else rel)
-            score = _landed(part_pts[other], Th, tree, config.reach)
-            if score > best_score:
-                best, best_score = Th, score
-    T[other] = _fit(part_pts[other], cloud, best, config.icp)[0]
+            grid.append((_landed(part_pts[other], Th, tree, config.reach), th, ps, Th))
+    # the forearm is nearly round: turned about its own axis it lands almost as well, so the
+    # best-scoring hypotheses of distinct basins are each refined, and the fit decides
+    grid.sort(key=lambda g: -g[0])
+    picked = []
+    for score, th, ps, Th in grid:
+        if all(abs(th - t2) > 10.0 or abs(ps - p2) > 20.0 for _, t2, p2, _ in picked):
+            picked.append((score, th, ps, Th))
+        if len(picked) == config.basins:
+            break
+    fits = []
+    for _, _, _, Th in picked:
+        Tf, rmse, _ = _fit(part_pts[other], cloud, Th, config.icp)
+        fits.append((_landed(part_pts[other], Tf, tree, config.reach), rmse, Tf))
+    T[other] = best_fit([(landed, rmse) for landed, rmse, _ in fits], fits)[2]
 
     labels = np.full(len(tgt), -1)
     for i in range(config.refinements + 1):
@@ -183,7 +221,11 @@ def register_parts(
     fitness, rmse = np.zeros(2), np.zeros(2)
     for k in (UPPER_ARM, FOREARM):
         own = tgt[labels == k]
-        fitness[k] = _landed(part_pts[k], T[k], cKDTree(own), config.reach) if len(own) else 0.0
+        pts = part_pts[k]
+        if facing[k] is not None:  # the part's template points that face the camera, placed
+            placed = pts @ T[k][:3, :3].T + T[k][:3, 3]
+            pts = pts[np.einsum("ij,ij->i", facing[k] @ T[k][:3, :3].T, np.asarray(viewpoint) - placed) > 0]
+        fitness[k] = _landed(pts, T[k], cKDTree(own), config.reach) if len(own) and len(pts) else 0.0
         if len(own) >= 100:  # the residual of the returned pose (no further fit)
             sub = to_cloud(own)
             estimate_normals(sub, config.icp.normal_radius, viewpoint)

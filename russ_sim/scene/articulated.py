@@ -37,6 +37,16 @@ BENT_MESHES = ("skin", "artery")
 HEIGHT_ITERATIONS = 12  # at most, fixed-point steps of a cell's height on the bent skin (3–6 reach a nanometre)
 
 
+PART_MARKER_X = 0.15  # m from the elbow along the arm: each part's ground-truth marker
+
+
+def part_marker_rest(x: float) -> list[float]:
+    """A part marker's rest position ({ph}): on the skin above the artery at station x."""
+    ph = ArmPhantom()
+    y = float(ph.artery_centerline(np.array([x]))[0, 1])
+    return [x, y, float(ph.top_height(x, y)[0, 0])]
+
+
 def is_articulated(model: mujoco.MjModel) -> bool:
     return mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_BODY, FOREARM_BODY) >= 0
 
@@ -87,9 +97,11 @@ def add_forearm(scene: mujoco.MjSpec) -> None:
                      rgba=src_geom.rgba, group=src_geom.group, contype=src_geom.contype,
                      conaffinity=src_geom.conaffinity, priority=src_geom.priority, solref=src_geom.solref,
                      solimp=src_geom.solimp, condim=src_geom.condim)
-    # Ground-truth frames of the parts (the twin's only: nothing the camera sees).
-    scene.body("phantom").add_site(name="upper_arm_frame", size=[0.002] * 3, group=5)
-    body.add_site(name="forearm_frame", size=[0.002] * 3, group=5)
+    # Ground-truth markers of the parts, on the skin over the artery (the twin's only: no
+    # camera sees them, group 5)
+    for parent, name, x in ((scene.body("phantom"), "upper_arm_marker", -PART_MARKER_X),
+                            (body, "forearm_marker", PART_MARKER_X)):
+        parent.add_site(name=name, pos=part_marker_rest(x), size=[0.002] * 3, group=5)
 
 
 def _relative(model: mujoco.MjModel, data: mujoco.MjData) -> tuple[np.ndarray, np.ndarray]:

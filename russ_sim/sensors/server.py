@@ -6,8 +6,9 @@ and threads do not fill it (they contend for Python's lock and the libraries' th
 pools: a sensor thread measured 0.69-0.76x against 0.99x synchronous). A frame is then
 observed one of its sensor's frame periods after its exposure (TaskConfig.sensor_latency_frames = 1).
 
-The server builds its own copy of the scene (`build_model()`): edits of the env's model at
-run time are not seen here. Frames come back through shared memory, one job at a time.
+The server builds its own copy of the scene (`build_model(scene)`, the env's SceneConfig):
+edits of the env's model at run time are not seen here (an articulated arm's bend is: it is
+the forearm's mocap pose, part of every state). Frames come back through shared memory, one job at a time.
 
 Failures: a sensor process that dies (killed, crashed) makes the next submit/collect raise
 SensorProcessError; close() never raises; the env's reset() starts a new process. The
@@ -70,7 +71,7 @@ def _exit_with_parent(parent_pid: int) -> None:
     threading.Thread(target=watch, name="russ_sim-sensors-parent-watch", daemon=True).start()
 
 
-def _serve(conn, camera, still, us, segmentation, names, parent_pid: int) -> None:
+def _serve(conn, camera, still, us, segmentation, names, parent_pid: int, scene=None) -> None:
     """The server's loop: ("render", state, ticks, seeds) → frames into shared memory."""
     _exit_with_parent(parent_pid)
     os.environ.setdefault("LP_NUM_THREADS", "1")  # one core here; the env's process has the other
@@ -83,7 +84,7 @@ def _serve(conn, camera, still, us, segmentation, names, parent_pid: int) -> Non
         from russ_sim.threads import set_compute_threads
 
         set_compute_threads(1)
-        model = build_model()
+        model = build_model() if scene is None else build_model(scene)
         data = mujoco.MjData(model)
         cams = {"camera": RGBDCamera(model, camera) if camera else None,
                 "still": RGBDCamera(model, still) if still else None}
@@ -174,7 +175,8 @@ class SensorServer:
 
     def __init__(self, camera: CameraConfig | None, still: CameraConfig | None, us: UltrasoundConfig,
                  segmentation: bool, K_camera: np.ndarray | None, K_still: np.ndarray | None,
-                 start_timeout_s: float = START_TIMEOUT_S, reply_timeout_s: float = REPLY_TIMEOUT_S) -> None:
+                 start_timeout_s: float = START_TIMEOUT_S, reply_timeout_s: float = REPLY_TIMEOUT_S,
+                 scene=None) -> None:
         self._layout = _layout(camera, still, us, segmentation)
         self._K = {"camera": K_camera, "still": K_still}
         self._segmentation = segmentation
@@ -196,7 +198,7 @@ class SensorServer:
             self._proc = self._res["proc"] = ctx.Process(
                 target=_serve, name="russ_sim-sensors", daemon=True,
                 args=(child, camera, still, us, segmentation, {k: b.name for k, b in self._blocks.items()},
-                      os.getpid()))
+                      os.getpid(), scene))
             self._proc.start()
             child.close()
             self._await_ready(start_timeout_s)
