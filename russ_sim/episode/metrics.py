@@ -66,7 +66,8 @@ def path_tre(policy, log, config, applied) -> list[dict | None]:
     left after the break — the last re-registration estimate after the move (taken or
     not: `accepted` says which) against the truth at that time — mean and max over its
     stations, and the mean on each part (the rest arm's station against the elbow; None
-    where the remaining path has no station). A move the trigger missed (`detected`
+    where the remaining path has no station; all None where the registration found no
+    pose at all). A move the trigger missed (`detected`
     False) is scored by the belief the scan went on with, from the first frame after the
     move began, against the truth once it ended. None where neither applies."""
     from russ_sim.phantom import ArmPhantom
@@ -83,10 +84,10 @@ def path_tre(policy, log, config, applied) -> list[dict | None]:
         if policy._plan_ct is None or not policy.beliefs:
             out.append(None)
             continue
-        if regs and det is not None:
-            tr, belief, accepted = regs[-1]
+        if det is not None:  # seen: scored at its last re-registration (or, with none, where the robot stopped)
+            tr, belief, accepted = regs[-1] if regs else (max(det.time, mv.end_s), None, False)
             s0 = float(det.detail.get("break_s", 0.0))
-        else:  # the move went unseen (or no estimate was made): the belief the scan went on with
+        else:  # the move went unseen: the belief the scan went on with
             tr, accepted = mv.end_s, False
             belief = [b for b, since in zip(policy.beliefs, policy.belief_since) if since <= mv.start_s]
             belief = belief[-1] if belief else policy.beliefs[0]
@@ -109,17 +110,19 @@ def path_tre(policy, log, config, applied) -> list[dict | None]:
             continue
         rest = ph.artery_centerline(stations)
         true = _true_map(log["phantom"][i], log["articulation"][i])
-        err = 1e3 * np.linalg.norm(belief.points(rest) - true(rest), axis=1)
         # the floor of any one rigid transform: the least-squares fit of the seen skin's true
         # motion (its top, rest → now), applied to the remaining artery
         skin = skin_template().points
         skin = skin[skin[:, 2] > 0.02]
         T_fit = _kabsch(skin, true(skin))
         floor = 1e3 * np.linalg.norm(rest @ T_fit[:3, :3].T + T_fit[:3, 3] - true(rest), axis=1)
-        parts = {}
-        for name, sel in (("upper_arm", stations < ph.params.elbow_x), ("forearm", stations >= ph.params.elbow_x)):
-            parts[name] = float(err[sel].mean()) if sel.any() else None
-        out.append({"mean": float(err.mean()), "max": float(err.max()), **parts, "detected": det is not None,
+        scores = {"mean": None, "max": None, "upper_arm": None, "forearm": None}
+        if belief is not None:  # the estimate's own error (none: no pose was found at all)
+            err = 1e3 * np.linalg.norm(belief.points(rest) - true(rest), axis=1)
+            scores.update(mean=float(err.mean()), max=float(err.max()))
+            for name, sel in (("upper_arm", stations < ph.params.elbow_x), ("forearm", stations >= ph.params.elbow_x)):
+                scores[name] = float(err[sel].mean()) if sel.any() else None
+        out.append({**scores, "detected": det is not None,
                     "accepted": bool(accepted),
                     "rigid_floor_mean": float(floor.mean()), "rigid_floor_max": float(floor.max())})
     return out

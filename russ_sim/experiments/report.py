@@ -241,19 +241,23 @@ def _articulated(rows: list[dict], out: Path) -> list[str]:
         if not res:
             continue
         tre = [x["path_tre_mm"][0] for x in res if x["path_tre_mm"] and x["path_tre_mm"][0] is not None]
-        pick = lambda key: [t[key] for t in tre if t.get(key) is not None]  # noqa: E731
+        # the belief the scan went on with: an accepted estimate, or the old one past a move unseen
+        used = [t for t in tre if t["accepted"] or not t["detected"]]
+        pick = lambda key, ts=used: [t[key] for t in ts if t.get(key) is not None]  # noqa: E731
         forearm[(kind, model)] = pick("forearm")
         gap = lambda m: [x["stitch_gap_mm"][m] for x in res if x["stitch_gap_mm"][m] is not None]  # noqa: E731
         lines.append(f"| {kind} | {model} | {len(res)} | {sum(x['moves_detected'] for x in res)} | "
                      f"{sum(any(x['resumed']) for x in res)} | {sum(x['sweep_complete'] for x in res)} "
-                     f"({100 * np.mean([x['sweep_complete'] for x in res]):.0f} %) | {_ms(pick('mean'))} | "
+                     f"({100 * np.mean([x['sweep_complete'] for x in res]):.0f} %) | {_ms(pick('mean'))} ({len(used)}) | "
                      f"{_ms(pick('upper_arm'))} | {_ms(pick('forearm'))} | {_ms(pick('max'))} | "
-                     f"{_ms(pick('rigid_floor_max'))} | {_ms([x['coverage'] for x in res])} | "
+                     f"{_ms(pick('rigid_floor_max', tre))} | {_ms([x['coverage'] for x in res])} | "
                      f"{_ms(gap('registration'))} / {_ms(gap('fine'))} |")
-    lines += ["", "TRE: the last re-registration's estimate after the move (taken or not) against the true bent arm, "
-                  "over the artery's stations 1 mm apart from the break to the sweep's end; per part by the elbow. "
-                  "The floor: the least-squares rigid fit of the seen skin's true motion, applied to the same "
-                  "stations — what no rigid registration can beat. Complete: the sweep reached its end."]
+    lines += ["", "TRE: the artery's error along the path left after the move — from the break to the sweep's end, "
+                  "stations 1 mm apart, per part by the elbow — of the belief the scan went on with (an accepted "
+                  "re-registration, or the old one past a move the trigger missed; in brackets: how many episodes), "
+                  "against the true bent arm. The floor: the least-squares rigid fit of the seen skin's true motion "
+                  "applied to the same stations, what no rigid registration can beat (every episode of the row). "
+                  "Complete: the sweep reached its end."]
     fig, ax = _figure(figsize=(7, 3.5))
     keys = [k for k in forearm if forearm[k]]
     ax.boxplot([forearm[k] for k in keys] or [[np.nan]], tick_labels=[f"{k}\n{m}" for k, m in keys] or ["-"])
