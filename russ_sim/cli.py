@@ -266,8 +266,8 @@ def cmd_bench(args: argparse.Namespace) -> int:
               f"rendering on {i['threads']} thread(s) in the same run {i['real_time_factor']:.2f} x)")
         a = rep["episode_articulated"]
         print(f"  {'articulated_vs_rigid_rtf_ratio':<{width}}  {a['ratio']:9.2f} x  (first {a['sim_s']:.0f} sim s with "
-              f"the move: elbow flexion, part-wise pipeline {', '.join(f'{v:.2f}' for v in a['articulated'])} x "
-              f"against board move, rigid pipeline {', '.join(f'{v:.2f}' for v in a['rigid'])} x, in alternation)")
+              f"the move, the part-wise pipeline: elbow flexion {', '.join(f'{v:.2f}' for v in a['articulated'])} x "
+              f"against a board move in the rigid scene {', '.join(f'{v:.2f}' for v in a['rigid'])} x, in alternation)")
     b = rep["scan_budget"]
     print(f"  CPU s per simulated s while scanning ({b['task']}: camera {b['rates_hz']['camera']:.0f} Hz, "
           f"B-mode {b['rates_hz']['ultrasound']:.0f} Hz, control {b['rates_hz']['control']:.0f} Hz):")

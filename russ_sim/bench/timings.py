@@ -189,20 +189,45 @@ def episode_real_time_factor(task: str = "motion_aware_scan", sim_s: float = 20.
             "sensors": sensors, **({"settings": settings} if settings else {})}
 
 
-# the main job's first 40 s hold its move (seed 0: at 24.2 s) and the re-registration: the articulated arm's
-# episode bends the elbow where the rigid one moves the board, on the same seed and times
+# the main job's first 40 s hold its move (seed 0: at 24.2 s) and the re-registration: the
+# articulated arm's episode bends the elbow where the rigid one moves the board, on the same
+# seed and times, both with the part-wise pipeline (the scene's cost, not the pipeline's)
 ARTICULATED_BENCH = {"move_kind": "flexion", "motion_model": "parts"}
+RIGID_BENCH = {"move_kind": "rigid", "motion_model": "parts"}
+
+
+def _warm_bent_kernels() -> None:
+    """One B-mode frame and one heightfield cut of a bent arm (their numba kernels)."""
+    import mujoco
+
+    from russ_sim.phantom.articulation import Articulation
+    from russ_sim.scene import SceneConfig, build_model, reset_to_home
+    from russ_sim.scene.articulated import ArmJoint, CutHeightfields, forearm_mocap_pose
+    from russ_sim.sensors.ultrasound import UltrasoundProbe
+
+    m = build_model(SceneConfig(articulated=True))
+    d = mujoco.MjData(m)
+    reset_to_home(m, d)
+    d.mocap_pos[1], d.mocap_quat[1] = forearm_mocap_pose(d.mocap_pos[0], d.mocap_quat[0],
+                                                         ArmJoint().forearm_transform(Articulation(20.0, 10.0)))
+    mujoco.mj_forward(m, d)
+    CutHeightfields(m).update(d)
+    UltrasoundProbe(m).render(d)
 
 
 def articulated_vs_rigid(sim_s: float = 40.0, pairs: int = 2) -> dict:
-    """The main job's episode with the articulated arm against the rigid one: real-time
+    """The main job's episode in the articulated scene against the rigid one: real-time
     factors of `pairs` episodes each, run in alternation (a load change weighs on both),
     and the ratio of their medians (articulated / rigid)."""
+    # untimed: the bent arm's kernel specialisations compiled (or loaded from numba's disk
+    # cache) here first, so no episode below pays for it
+    episode_real_time_factor(sim_s=1.0, **ARTICULATED_BENCH)
+    _warm_bent_kernels()
     rigid, bent = [], []
     for _ in range(pairs):
-        rigid.append(episode_real_time_factor(sim_s=sim_s)["real_time_factor"])
+        rigid.append(episode_real_time_factor(sim_s=sim_s, **RIGID_BENCH)["real_time_factor"])
         bent.append(episode_real_time_factor(sim_s=sim_s, **ARTICULATED_BENCH)["real_time_factor"])
-    return {"sim_s": sim_s, "settings": ARTICULATED_BENCH, "rigid": rigid, "articulated": bent,
+    return {"sim_s": sim_s, "settings": ARTICULATED_BENCH, "rigid_settings": RIGID_BENCH, "rigid": rigid, "articulated": bent,
             "ratio": float(np.median(bent) / np.median(rigid))}
 
 

@@ -80,6 +80,8 @@ class ScanEnv(gym.Env):
         self._mocap = int(self.model.body("phantom").mocapid[0])
         self._forearm = None  # (body id, mocap id, the elbow, the heightfields' cutter) of an articulated arm
         self._rest_markers = None
+        self._cut_for = None  # the bend the heightfields were last cut for
+        self._marker_sites = None
         if self.articulated:
             from russ_sim.scene.articulated import FOREARM_BODY, ArmJoint, CutHeightfields
 
@@ -304,8 +306,9 @@ class ScanEnv(gym.Env):
 
     def _set_phantom(self, pose: PlanarPose, bend: Articulation) -> None:
         self._place(self.data.mocap_pos, self.data.mocap_quat, pose, bend)
-        if self._forearm is not None:
+        if self._forearm is not None and bend != self._cut_for:
             self._forearm[3].update(self.data)  # the parts' heightfields onto the bent skin
+            self._cut_for = bend
 
     def _place(self, mocap_pos: np.ndarray, mocap_quat: np.ndarray, pose: PlanarPose, bend: Articulation) -> None:
         """Write the phantom's (and the forearm's) mocap poses for a board pose and a bend."""
@@ -316,7 +319,7 @@ class ScanEnv(gym.Env):
 
             _, mid, joint, _ = self._forearm
             mocap_pos[mid], mocap_quat[mid] = forearm_mocap_pose(
-                mocap_pos[self._mocap], mocap_quat[self._mocap], joint.elbow.forearm_transform(bend))
+                mocap_pos[self._mocap], mocap_quat[self._mocap], joint.forearm_transform(bend))
 
     def _physics_hook(self, d: mujoco.MjData) -> None:
         t = d.time + self.model.opt.timestep
@@ -334,7 +337,9 @@ class ScanEnv(gym.Env):
         from russ_sim.scene.articulated import PART_MARKER_X, part_marker_rest
 
         if self._forearm is not None:
-            return np.stack([self.data.site_xpos[self.model.site(n).id] for n in ("upper_arm_marker", "forearm_marker")])
+            if self._marker_sites is None:
+                self._marker_sites = [self.model.site(n).id for n in ("upper_arm_marker", "forearm_marker")]
+            return self.data.site_xpos[self._marker_sites].copy()
         if self._rest_markers is None:
             self._rest_markers = np.array([part_marker_rest(-PART_MARKER_X), part_marker_rest(PART_MARKER_X)])
         R = self.data.xmat[self._phantom_body].reshape(3, 3)
@@ -520,8 +525,7 @@ class ScanEnv(gym.Env):
         if self._forearm is not None:
             from russ_sim.phantom._articulation_kernel import rest_point
 
-            joint = self._forearm[2]
-            return float(rest_point(p[0], p[1], p[2], joint.packed_from(self.model, self.data))[0])
+            return float(rest_point(p[0], p[1], p[2], self._forearm[2].packed(self.bend()))[0])
         return float(p[0])
 
     def _reward_terms(self, contact: float, control) -> dict:

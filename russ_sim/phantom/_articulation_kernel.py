@@ -27,23 +27,29 @@ def _weight(x, xe, h):
 
 
 @njit(cache=True, inline="always")
-def _turn(dx, dy, dz, a, b):
-    """R_y(−a)·R_x(b)·d."""
-    cb, sb = np.cos(b), np.sin(b)
+def _turn_cs(dx, dy, dz, ca, sa, cb, sb):
+    """R_y(−a)·R_x(b)·d, from the angles' cosines and sines."""
     y1 = cb * dy - sb * dz
     z1 = sb * dy + cb * dz
-    ca, sa = np.cos(a), np.sin(a)
     return ca * dx - sa * z1, y1, sa * dx + ca * z1
 
 
 @njit(cache=True, inline="always")
-def _unturn(dx, dy, dz, a, b):
-    """(R_y(−a)·R_x(b))ᵀ·d = R_x(−b)·R_y(a)·d."""
-    ca, sa = np.cos(a), np.sin(a)
+def _turn(dx, dy, dz, a, b):
+    return _turn_cs(dx, dy, dz, np.cos(a), np.sin(a), np.cos(b), np.sin(b))
+
+
+@njit(cache=True, inline="always")
+def _unturn_cs(dx, dy, dz, ca, sa, cb, sb):
+    """(R_y(−a)·R_x(b))ᵀ·d = R_x(−b)·R_y(a)·d, from the angles' cosines and sines."""
     x1 = ca * dx + sa * dz
     z1 = -sa * dx + ca * dz
-    cb, sb = np.cos(b), np.sin(b)
     return x1, cb * dy + sb * z1, -sb * dy + cb * z1
+
+
+@njit(cache=True, inline="always")
+def _unturn(dx, dy, dz, a, b):
+    return _unturn_cs(dx, dy, dz, np.cos(a), np.sin(a), np.cos(b), np.sin(b))
 
 
 @njit(cache=True, inline="always")
@@ -55,9 +61,9 @@ def rest_point(qx, qy, qz, art):
     dx, dy, dz = qx - jx, qy - jy, qz - jz
     if _weight(qx, xe, h) == 0.0:  # g(0) = 0: the upper arm, where the map is the identity
         return qx, qy, qz
-    ca, sa = np.cos(th), np.sin(th)
+    ca, sa = art[7], art[8]
     if _weight(jx + ca * dx + sa * dz, xe, h) == 1.0:  # g(1) = 0: the rigid forearm
-        rx, ry, rz = _unturn(dx, dy, dz, th, ps)
+        rx, ry, rz = _unturn_cs(dx, dy, dz, ca, sa, art[9], art[10])
         return jx + rx, jy + ry, jz + rz
     # Newton's method on g(w) = smoothstep(x(w)) − w, kept inside the bracket [lo, hi]
     # of the sign change (a step out of it bisects instead)
@@ -98,6 +104,9 @@ def articulated_point(px, py, pz, art):
     w = _weight(px, xe, h)
     if w == 0.0:
         return px, py, pz
+    if w == 1.0:  # the rigid forearm
+        qx, qy, qz = _turn_cs(px - jx, py - jy, pz - jz, art[7], art[8], art[9], art[10])
+        return jx + qx, jy + qy, jz + qz
     qx, qy, qz = _turn(px - jx, py - jy, pz - jz, w * th, w * ps)
     return jx + qx, jy + qy, jz + qz
 
@@ -125,8 +134,15 @@ def articulated_normals(p, n, art, out):
         out[i, 0], out[i, 1], out[i, 2] = _turn(n[i, 0], n[i, 1], n[i, 2], w * art[5], w * art[6])
 
 
+@njit(cache=True)
+def _trig(th, ps):
+    """cos θ, sin θ, cos ψ, sin ψ by the kernels' own maths (NumPy's may round differently)."""
+    return np.cos(th), np.sin(th), np.cos(ps), np.sin(ps)
+
+
 def pack(centre: np.ndarray, station: float, half_width: float, flexion_rad: float, rotation_rad: float) -> np.ndarray:
-    return np.array([*np.asarray(centre, float), station, half_width, flexion_rad, rotation_rad], dtype=np.float64)
+    return np.array([*np.asarray(centre, float), station, half_width, flexion_rad, rotation_rad,
+                     *_trig(float(flexion_rad), float(rotation_rad))], dtype=np.float64)
 
 
 @njit(cache=True, inline="always")

@@ -57,7 +57,7 @@ RECAPTURE_FAILURES = ("residual", "overlap", "ambiguous-axis", "no-hypothesis")
 # it out of the part fits, the path blends between the parts over it (ours)
 PATH_BLEND_M = 0.025
 RETURN_CLEARANCE_M = 0.05  # the probe's face keeps this far from the seen arm on its way back ...
-RETURN_APPROACH_M = 0.06  # ... but for the last stretch to the hover pose
+RETURN_APPROACH_M = 0.06  # ... but near its start and its hover pose
 RETURN_HEIGHT_M = 0.10  # a move around the arm passes this high above its highest point
 # the arm's cloud keeps points up to this above the board with motion_model='parts': the
 # forearm flexed 40° (the twin's limit) rises to 0.22 m (0.25 m · sin 40° + its 0.06 m)
@@ -134,17 +134,19 @@ class SegmentChain:
 
 def clear_of(points: np.ndarray | None, p0, R0, p1, R1, t0, clearance: float):
     """A move from (p0, R0) to (p1, R1) that keeps the probe's face `clearance` from the
-    arm (points, {b}) until it nears p1 (the last RETURN_APPROACH_M
-    are the landing's): the straight Segment where it does; else up to RETURN_HEIGHT_M
-    above the arm's highest point, across, and down (ours: the arm may have been bent up
-    into the way; the impedance law lags its target by up to ~3 cm in a fast move)."""
+    arm (points, {b}) away from its ends (RETURN_APPROACH_M from either: a probe held on
+    the skin leaves it, and the last stretch is the landing's): the straight Segment
+    where it does; else up to RETURN_HEIGHT_M above the arm's highest point, across, and
+    down (ours: a bent forearm may rise into the way; the impedance law lags its target
+    by up to ~6 cm in a fast move)."""
     direct = Segment(p0, R0, p1, R1, t0)
     if points is None or not len(points):
         return direct
     from scipy.spatial import cKDTree
 
     samples = np.array([direct.at(t0 + u * direct.duration)[0] for u in np.linspace(0.0, 1.0, 60)])
-    samples = samples[np.linalg.norm(samples - p1, axis=1) > RETURN_APPROACH_M]
+    far = (np.linalg.norm(samples - p0, axis=1) > RETURN_APPROACH_M) & (np.linalg.norm(samples - p1, axis=1) > RETURN_APPROACH_M)
+    samples = samples[far]
     if not len(samples) or cKDTree(points).query(samples)[0].min() >= clearance:
         return direct
     z = max(float(points[:, 2].max()) + RETURN_HEIGHT_M, p0[2], p1[2])
@@ -826,9 +828,11 @@ class MotionAwarePolicy:
             return self._end_sweep(t, "break point out of the robot's reach after the move")
         p0, R0 = self._start_pose()
         hover = p0 - HOVER_M * R0[:, 2]
-        # the arm as registered (the template placed where the belief puts it): the camera's
-        # cloud may miss what rises out of its height filter
-        arm = belief.points(self.skin_template.points)
+        # a bent arm as registered (the template placed where the belief puts it; the
+        # camera's cloud may miss what rises out of its height filter); a rigid arm lies
+        # flat on its board, and the straight move back clears it
+        bent = not np.allclose(belief.relative, np.eye(4), atol=1e-9)
+        arm = belief.points(self.skin_template.points) if bent else None
         self._segment = clear_of(arm, self._target[0], self._target[1], hover, R0, t, RETURN_CLEARANCE_M)
         if isinstance(self._segment, SegmentChain):
             self.log(t, "return_around_arm", height_mm=1e3 * float(self._segment.segments[1].p0[2]))

@@ -104,9 +104,20 @@ def add_forearm(scene: mujoco.MjSpec) -> None:
         parent.add_site(name=name, pos=part_marker_rest(x), size=[0.002] * 3, group=5)
 
 
+_MOCAP_IDS: "weakref.WeakKeyDictionary[mujoco.MjModel, tuple[int, int]]" = weakref.WeakKeyDictionary()
+
+
+def _mocap_ids(model: mujoco.MjModel) -> tuple[int, int]:
+    """(phantom, forearm) mocap indices, looked up once per model (a name lookup costs ~20 µs)."""
+    ids = _MOCAP_IDS.get(model)
+    if ids is None:
+        ids = _MOCAP_IDS[model] = (int(model.body("phantom").mocapid[0]), int(model.body(FOREARM_BODY).mocapid[0]))
+    return ids
+
+
 def _relative(model: mujoco.MjModel, data: mujoco.MjData) -> tuple[np.ndarray, np.ndarray]:
     """The forearm's rotation and position in the phantom's frame, from the mocap poses."""
-    ph, fa = model.body("phantom").mocapid[0], model.body(FOREARM_BODY).mocapid[0]
+    ph, fa = _mocap_ids(model)
     R_ph, R_fa = np.empty(9), np.empty(9)
     mujoco.mju_quat2Mat(R_ph, data.mocap_quat[ph] / np.linalg.norm(data.mocap_quat[ph]))
     mujoco.mju_quat2Mat(R_fa, data.mocap_quat[fa] / np.linalg.norm(data.mocap_quat[fa]))
@@ -147,6 +158,17 @@ class ArmJoint:
     def __init__(self) -> None:
         self.elbow = Elbow(ArmPhantom())
         self.centre = self.elbow.centre
+        self._last: tuple[Articulation, np.ndarray] | None = None
+
+    def forearm_transform(self, art: Articulation) -> np.ndarray:
+        """Elbow.forearm_transform with the centre computed once, and the last result kept
+        (the env asks at every physics step, and the bend is still most of the time)."""
+        if self._last is None or self._last[0] != art:
+            R = self.elbow.rotation(art)
+            T = np.eye(4)
+            T[:3, :3], T[:3, 3] = R, self.centre - R @ self.centre
+            self._last = (art, T)
+        return self._last[1].copy()
 
     def packed(self, art: Articulation) -> np.ndarray:
         return pack(self.centre, self.elbow.station, self.elbow.half_width,
@@ -206,14 +228,14 @@ class BentMeshes:
     def update(self, data: mujoco.MjData) -> bool:
         """Bend the meshes to data's articulation; True if they changed."""
         art = self.joint.packed_from(self.model, data)
-        if np.array_equal(art[5:], self._art):
+        if np.array_equal(art[5:7], self._art):
             return False
         for mid, va, vn, na, R, t, p, n, q, m in self.meshes:
             articulated_points(p, art, q)
             articulated_normals(p, n, art, m)
             self.model.mesh_vert[va:va + vn] = (q - t) @ R  # {ph} → the geom's frame
             self.model.mesh_normal[na:na + vn] = m @ R
-        self._art = art[5:].copy()
+        self._art = art[5:7].copy()
         self.version += 1
         return True
 
@@ -260,12 +282,12 @@ class CutHeightfields:
     def update(self, data: mujoco.MjData) -> bool:
         """Re-cut both fields for data's articulation; True if they changed."""
         art = self.joint.packed_from(self.model, data)
-        if np.array_equal(art[5:], self._art):
+        if np.array_equal(art[5:7], self._art):
             return False
-        if not np.any(art[5:]):  # rest: the fields' own shares, exactly
+        if not np.any(art[5:7]):  # rest: the fields' own shares, exactly
             for (hid, adr, nrow, ncol, *_), share in zip(self.fields, self._shares):
                 self.model.hfield_data[adr:adr + nrow * ncol] = share
-            self._art = art[5:].copy()
+            self._art = art[5:7].copy()
             return True
         R, t = _relative(self.model, data)
         for part, (hid, adr, nrow, ncol, size, cols, xy) in enumerate(self.fields):
@@ -278,5 +300,5 @@ class CutHeightfields:
             h /= self._scale
             grid = self.model.hfield_data[adr:adr + nrow * ncol].reshape(nrow, ncol)
             grid[:, cols] = np.clip(h, 0.0, 1.0).reshape(nrow, len(cols))
-        self._art = art[5:].copy()
+        self._art = art[5:7].copy()
         return True

@@ -277,7 +277,7 @@ class UltrasoundProbe:
         if self._joint is None:
             return None
         art = self._joint.packed_from(self.model, data)
-        return art if np.any(art[5:]) else None
+        return art if np.any(art[5:7]) else None
 
     def _rest_scanlines(self, data: mujoco.MjData, face: np.ndarray, beam: np.ndarray, bend: np.ndarray):
         """The face points and beam in the rest arm's frame, and the indentation of the part
