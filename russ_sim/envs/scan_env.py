@@ -546,10 +546,11 @@ class ScanEnv(gym.Env):
         if contact is None:
             contact = float(np.linalg.norm(probe_contact_wrench(self.model, self.data)))
         started = sum(1 for mv in self._moves if self.data.time >= mv.start_s)
+        bend = self.bend()
         out = {
             "phantom_pose": self.phantom_pose(),
             "forearm_pose": self.forearm_pose(),
-            "articulation": np.array([self.bend().flexion_deg, self.bend().rotation_deg]),  # deg: flexion, rotation
+            "articulation": np.array([bend.flexion_deg, bend.rotation_deg]),  # deg: flexion, rotation
             "part_markers": self.part_markers(),
             "phantom_moving": self.phantom_moving(),
             "moves_applied": started,

@@ -37,7 +37,7 @@ BENT_MESHES = ("skin", "artery")
 HEIGHT_ITERATIONS = 12  # at most, fixed-point steps of a cell's height on the bent skin (3–6 reach a nanometre)
 
 
-PART_MARKER_X = 0.15  # m from the elbow along the arm: each part's ground-truth marker
+PART_MARKER_X = 0.15  # m: the part markers sit at stations ∓0.15 (the elbow is at 0), one on each part
 
 
 def part_marker_rest(x: float) -> list[float]:
